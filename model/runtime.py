@@ -4,14 +4,24 @@ Each `step` takes one frame's 256 sampled points (calibrated world) and returns 
 newest frame goes through the point encoder: the features of past frames wait in a ring buffer,
 so the history t-5 ... t-20 costs nothing. z is the prior's mean (0) unless `z="sample"`.
 
-With `jit=True` (the default) the two halves of a live step, the frame encoder and the pose
-generator (history fusion, condition embeddings, MoE decoder, expanders), are traced once at
-batch 1 into frozen TorchScript graphs: a step is two graph calls instead of about fifty Python
-module calls, which is faster and, inside the server, holds the GIL far less often.
+A live step is two graphs at batch 1: the frame encoder, and the pose generator (history fusion,
+condition embeddings, MoE decoder, expanders). `backend` says what runs them:
+
+- ``"onnx"``: both are exported once (``torch.onnx``, the TorchScript-based exporter) and run by
+  ONNX Runtime on one thread: the fastest on a CPU (per-op cost of a few microseconds, where
+  TorchScript's is tens), and it releases the GIL while it runs;
+- ``"torchscript"``: both traced into frozen TorchScript graphs;
+- ``"eager"``: the PyTorch modules as they are (the reference the others are tested against);
+- ``"auto"`` (default): ``"onnx"`` when ``onnxruntime`` and ``onnx`` are installed (they are
+  project dependencies), else ``"torchscript"``.
+
+Everything around the graphs (point groupings, history, decoding) is numpy, so the backends are
+interchangeable: the tests hold all three to the eager model's poses.
 """
 
 from __future__ import annotations
 
+import io
 import warnings
 from collections import deque
 from pathlib import Path
@@ -28,6 +38,9 @@ from model.pose import PoseFrame
 from model.skeleton import Skeleton, bandai_skeleton, bandai_tpose_rotations
 
 SHIPPED = Path(__file__).parent / "weights" / "movin.pt"
+BACKENDS = ("auto", "onnx", "torchscript", "eager")
+ENCODE_INPUTS = ("points", "c1", "g1", "c2", "g2")
+GENERATE_INPUTS = ("feats", "offsets", "present", "x_prev", "g_prev", "z")
 
 
 class CheckpointError(ValueError):
@@ -35,7 +48,7 @@ class CheckpointError(ValueError):
 
 
 def load_checkpoint(path: str | Path | None = None) -> dict:
-    path = Path(path) if path is not None else SHIPPED
+    path = Path(path) if path else SHIPPED
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist (train one with `movin train`)")
     ck = torch.load(path, map_location="cpu", weights_only=False)
@@ -67,13 +80,101 @@ def _trace(module: nn.Module, example: tuple) -> torch.jit.ScriptModule:
     torch 2.13 marks `torch.jit.trace` deprecated in favour of `torch.compile` / `torch.export`,
     but neither suits this CPU live path (compile needs a C++ toolchain and seconds of warm-up;
     an exported program still runs op by op in Python), so the pinned torch's TorchScript is used
-    and its deprecation notice silenced here; `jit=False` gives the eager model.
+    and its deprecation notice silenced here.
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # batch-1 branches are meant to be fixed
         warnings.simplefilter("ignore", DeprecationWarning)
         traced = torch.jit.trace(module.eval(), example, check_trace=False)
         return torch.jit.freeze(traced)
+
+
+def _examples(cfg: MovinConfig, norm: Normaliser, P: int) -> tuple[tuple, tuple]:
+    """Batch-1 example inputs of the encoder and the generator (P: the encoder's feature width)."""
+    (s1, _, k1), (s2, _, k2) = cfg.sa1, cfg.sa2
+    H = len(cfg.history)
+    enc = (torch.zeros(1, cfg.n_points, 3), torch.zeros(1, s1, dtype=torch.long),
+           torch.zeros(1, s1, k1, dtype=torch.long), torch.zeros(1, s2, dtype=torch.long),
+           torch.zeros(1, s2, k2, dtype=torch.long))
+    gen = (torch.zeros(1, H, P), torch.zeros(1, H, 3), torch.ones(1, H),
+           torch.zeros((1,) + norm.x_mean.shape), torch.zeros(1, len(norm.g_mean)), torch.zeros(1, cfg.latent))
+    return enc, gen
+
+
+class _TorchGraphs:
+    """The two halves of a step as torch modules (eager, or traced with `jit`); numpy in and out."""
+
+    def __init__(self, model: MovinCVAE, norm: Normaliser, *, jit: bool):
+        self._encode, self._generate = model.frame_encoder, _Generate(model)
+        if jit:
+            with torch.inference_mode(False), torch.no_grad():
+                enc, _ = _examples(model.cfg, norm, 1)
+                self._encode = _trace(self._encode, enc)
+                _, gen = _examples(model.cfg, norm, self._encode(*enc).shape[-1])
+                self._generate = _trace(self._generate, gen)
+
+    @torch.inference_mode()
+    def encode(self, *arrays: np.ndarray) -> np.ndarray:
+        return self._encode(*(torch.from_numpy(a) for a in arrays))[0].numpy()
+
+    @torch.inference_mode()
+    def generate(self, *arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x_hat, g_hat = self._generate(*(torch.from_numpy(a) for a in arrays))
+        return x_hat.numpy(), g_hat.numpy()
+
+
+class _OnnxGraphs:
+    """The two halves of a step exported to ONNX and run by ONNX Runtime on `threads` threads."""
+
+    def __init__(self, model: MovinCVAE, norm: Normaliser, *, threads: int):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = max(1, threads)
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-wait between frames
+        options.log_severity_level = 3
+        enc, _ = _examples(model.cfg, norm, 1)
+        with torch.no_grad():
+            P = model.frame_encoder(*enc).shape[-1]
+        _, gen = _examples(model.cfg, norm, P)
+        self._encode = ort.InferenceSession(
+            _export(model.frame_encoder, enc, ENCODE_INPUTS, ("feat",)), options, providers=["CPUExecutionProvider"])
+        self._generate = ort.InferenceSession(
+            _export(_Generate(model), gen, GENERATE_INPUTS, ("x_hat", "g_hat")), options,
+            providers=["CPUExecutionProvider"])
+
+    def encode(self, *arrays: np.ndarray) -> np.ndarray:
+        return self._encode.run(None, dict(zip(ENCODE_INPUTS, arrays, strict=True)))[0][0]
+
+    def generate(self, *arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x_hat, g_hat = self._generate.run(None, dict(zip(GENERATE_INPUTS, arrays, strict=True)))
+        return x_hat, g_hat
+
+
+def _export(module: nn.Module, example: tuple, inputs: tuple[str, ...], outputs: tuple[str, ...]) -> bytes:
+    """`module` at batch 1 as an ONNX model (bytes), by the TorchScript-based exporter."""
+    buffer = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # the tracer's notes on batch-1 branches, the exporter's deprecation
+        torch.onnx.export(module.eval(), example, buffer, input_names=list(inputs), output_names=list(outputs),
+                          dynamo=False, opset_version=17)
+    return buffer.getvalue()
+
+
+def _resolve_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend != "auto":
+        return backend
+    try:
+        import onnx  # noqa: F401 - the exporter needs it
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return "torchscript"
+    return "onnx"
 
 
 class PoseEstimator:
@@ -85,7 +186,7 @@ class PoseEstimator:
         z: str = "mean",
         seed: int = 0,
         threads: int | None = 1,
-        jit: bool = True,
+        backend: str = "auto",
     ):
         if z not in ("mean", "sample"):
             raise ValueError(f"z must be 'mean' or 'sample', got {z!r}")
@@ -98,31 +199,14 @@ class PoseEstimator:
         self.generator = torch.Generator().manual_seed(seed)
         self.skeleton: Skeleton = bandai_skeleton()
         self.tpose = bandai_tpose_rotations()
-        self._gm, self._gs = torch.tensor(norm.g_mean), torch.tensor(norm.g_std)
-        self._xm, self._xs = torch.tensor(norm.x_mean), torch.tensor(norm.x_std)
-        self._encode, self._generate = self.model.frame_encoder, _Generate(self.model)
-        if jit:
-            self._trace()
+        self._gm, self._gs = np.asarray(norm.g_mean), np.asarray(norm.g_std)
+        self._xm, self._xs = np.asarray(norm.x_mean), np.asarray(norm.x_std)
+        self.backend = _resolve_backend(backend)
+        if self.backend == "onnx":
+            self._graphs = _OnnxGraphs(self.model, norm, threads=threads or 1)
+        else:
+            self._graphs = _TorchGraphs(self.model, norm, jit=self.backend == "torchscript")
         self.reset()
-
-    def _trace(self) -> None:
-        cfg = self.cfg
-        (s1, _, k1), (s2, _, k2) = cfg.sa1, cfg.sa2
-        H = len(cfg.history)
-        with torch.inference_mode(False), torch.no_grad():
-            self._encode = _trace(self.model.frame_encoder, (
-                torch.zeros(1, cfg.n_points, 3), torch.zeros(1, s1, dtype=torch.long),
-                torch.zeros(1, s1, k1, dtype=torch.long), torch.zeros(1, s2, dtype=torch.long),
-                torch.zeros(1, s2, k2, dtype=torch.long),
-            ))
-            P = self._encode(torch.zeros(1, cfg.n_points, 3), *(
-                torch.zeros(shape, dtype=torch.long) for shape in ((1, s1), (1, s1, k1), (1, s2), (1, s2, k2))
-            )).shape[-1]
-            self._generate = _trace(_Generate(self.model), (
-                torch.zeros(1, H, P), torch.zeros(1, H, 3), torch.ones(1, H),
-                torch.zeros((1,) + self.norm.x_mean.shape), torch.zeros(1, len(self.norm.g_mean)),
-                torch.zeros(1, cfg.latent),
-            ))
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, **kwargs) -> PoseEstimator:
@@ -133,12 +217,11 @@ class PoseEstimator:
 
     def reset(self) -> None:
         depth = max(self.cfg.history) + 1
-        self._feats: deque[tuple[torch.Tensor, np.ndarray, bool]] = deque(maxlen=depth)
-        self._g_prev = torch.zeros(1, len(self.norm.g_mean))  # normalised: zeros are the mean pose
-        self._x_prev = torch.zeros((1,) + self.norm.x_mean.shape)
+        self._feats: deque[tuple[np.ndarray, np.ndarray, bool]] = deque(maxlen=depth)
+        self._g_prev = np.zeros((1, len(self.norm.g_mean)), np.float32)  # normalised: zeros are the mean pose
+        self._x_prev = np.zeros((1,) + self.norm.x_mean.shape, np.float32)
         self._centroid = None
 
-    @torch.inference_mode()
     def step(self, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
         """sampled (N, 3) world, valid (N,) -> PoseFrame of this frame."""
         sampled = np.asarray(sampled, dtype=np.float32)
@@ -156,24 +239,21 @@ class PoseEstimator:
         centroid = self._centroid
         centred = np.where(valid[:, None], sampled - centroid.astype(np.float32), 0.0).astype(np.float32)
         groups = precompute_groups(centred, valid, sa1=self.cfg.sa1, sa2=self.cfg.sa2)
-        t = lambda a: torch.as_tensor(a)[None]
-        feat = self._encode(
-            t(centred), t(groups["c1"]), t(groups["g1"]), t(groups["c2"]), t(groups["g2"])
-        )[0]
+        feat = self._graphs.encode(centred[None], *(groups[k][None] for k in ("c1", "g1", "c2", "g2")))
         self._feats.append((feat, centroid.copy(), present))
         n = len(self._feats)
         hist = [self._feats[max(0, n - 1 - k)] for k in self.cfg.history]
-        feats = torch.stack([h[0] for h in hist])[None]  # (1, H, P)
-        offsets = torch.tensor(np.stack([h[1] - centroid for h in hist]), dtype=torch.float32)[None]  # (1, H, 3)
-        pres = torch.tensor([float(h[2]) for h in hist])[None]  # (1, H)
+        feats = np.stack([h[0] for h in hist])[None]  # (1, H, P)
+        offsets = np.stack([h[1] - centroid for h in hist]).astype(np.float32)[None]  # (1, H, 3)
+        pres = np.array([[float(h[2]) for h in hist]], np.float32)  # (1, H)
         if self.z_mode == "sample":
-            z = torch.randn(1, self.cfg.latent, generator=self.generator)
+            z = torch.randn(1, self.cfg.latent, generator=self.generator).numpy()
         else:
-            z = torch.zeros(1, self.cfg.latent)
-        x_hat, g_hat = self._generate(feats, offsets, pres, self._x_prev, self._g_prev, z)
+            z = np.zeros((1, self.cfg.latent), np.float32)
+        x_hat, g_hat = self._graphs.generate(feats, offsets, pres, self._x_prev, self._g_prev, z)
         self._x_prev, self._g_prev = x_hat, g_hat
-        g = (g_hat[0] * self._gs + self._gm).numpy()
-        x = (x_hat[0] * self._xs + self._xm).numpy()
+        g = g_hat[0] * self._gs + self._gm
+        x = x_hat[0] * self._xs + self._xm
         return PoseFrame(**decode_pose(self.skeleton, g, x, centroid))
 
 

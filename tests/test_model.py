@@ -131,20 +131,32 @@ def test_checkpoint_round_trip_and_runtime(tiny_run):
         est.step(pts[:10], valid[:10])
 
 
-def test_traced_live_step_matches_the_eager_model(tiny_run):
-    """The TorchScript live path (default) gives the eager model's poses, history and all."""
+@pytest.mark.parametrize("backend", ["onnx", "torchscript"])
+def test_compiled_live_step_matches_the_eager_model(tiny_run, backend):
+    """The ONNX Runtime (default) and TorchScript live paths give the eager model's poses, history and all."""
     from model.runtime import PoseEstimator
 
     path, _ = tiny_run
-    traced, eager = PoseEstimator.from_checkpoint(path), PoseEstimator.from_checkpoint(path, jit=False)
-    assert isinstance(traced._encode, torch.jit.ScriptModule) and not isinstance(eager._encode, torch.jit.ScriptModule)
+    fast = PoseEstimator.from_checkpoint(path, backend=backend)
+    eager = PoseEstimator.from_checkpoint(path, backend="eager")
+    assert fast.backend == backend and eager.backend == "eager"
     rng = np.random.default_rng(3)
     for k in range(25):  # past the longest history offset (20 frames)
         pts = (rng.normal(size=(256, 3)) * 0.3 + [0.02 * k, 1, 3]).astype(np.float32)
         valid = np.arange(256) < 180 + k
-        a, b = traced.step(pts, valid), eager.step(pts, valid)
+        a, b = fast.step(pts, valid), eager.step(pts, valid)
         np.testing.assert_allclose(a.positions, b.positions, atol=1e-5)
         np.testing.assert_allclose(a.contacts, b.contacts, atol=1e-5)
+        np.testing.assert_allclose(a.rotations, b.rotations, atol=1e-5)
+
+
+def test_default_backend_is_onnx_runtime_and_unknown_ones_are_refused(tiny_run):
+    from model.runtime import PoseEstimator
+
+    path, _ = tiny_run
+    assert PoseEstimator.from_checkpoint(path).backend == "onnx"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        PoseEstimator.from_checkpoint(path, backend="tensorrt")
 
 
 def test_bad_checkpoint_is_refused(tmp_path):
