@@ -82,14 +82,23 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
 # ---- the pipeline, frame by frame --------------------------------------------------------
 
 
-def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None):
-    """[(frame index, PoseFrame | None, latency_ms)] for frames[start:], causally."""
+def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0):
+    """[(frame index, PoseFrame | None, latency_ms)] for frames[start:], causally.
+
+    ``rate_hz`` > 0 paces the frames as a sensor does (frame k starts at k / rate_hz, the machine
+    idle in between); 0 runs them back to back.
+    """
     from server.pipeline import Pipeline
 
     pipe = Pipeline(estimator, ik, smoother=smoother)
     pipe.set_calibration(calibration)
     out = []
-    for i in range(start, len(frames)):
+    t_start = time.perf_counter()
+    for k, i in enumerate(range(start, len(frames))):
+        if rate_hz > 0:
+            wait = t_start + k / rate_hz - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
         t0 = time.perf_counter()
         res = pipe.process(frames[i])
         lat = dict(res.latency_ms)
@@ -167,6 +176,8 @@ def cmd_bench(argv: list[str]) -> int:
     ap.add_argument("--checkpoint")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--distance", type=float, default=3.0)
+    ap.add_argument("--rate", type=float, default=20.0,
+                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only)")
     ap.add_argument("--json", help="write the JSON here too")
     args = ap.parse_args(argv)
     import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
@@ -189,24 +200,36 @@ def cmd_bench(argv: list[str]) -> int:
     ik = FootContactIK(est.skeleton)
     clip = frames[10:]
     reps = [clip[i % len(clip)] for i in range(args.frames + 20)]
-    results = run_pipeline(reps, calibration, est, ik, smoother=PoseSmoother(est.skeleton))[20:]  # skip warm-up
-    stages: dict[str, list[float]] = {}
-    for _, pose, lat in results:
-        if pose is None:
-            continue
-        for k, v in lat.items():
-            stages.setdefault(k, []).append(v)
     name = {"segment": "calibration_apply", "model": "model", "smooth": "smoothing", "ik": "ik", "total": "whole_frame"}
-    report = {
-        "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads()},
-        "frames": len(results),
-        "frames_with_person": len(stages.get("total", [])),
-        "stages_ms": {
+
+    def timed(rate_hz: float) -> tuple[int, int, dict]:
+        results = run_pipeline(reps, calibration, est, ik, smoother=PoseSmoother(est.skeleton),
+                               rate_hz=rate_hz)[20:]  # skip warm-up
+        stages: dict[str, list[float]] = {}
+        for _, pose, lat in results:
+            if pose is None:
+                continue
+            for k, v in lat.items():
+                stages.setdefault(k, []).append(v)
+        return len(results), len(stages.get("total", [])), {
             name.get(k, k): {p: round(float(np.percentile(v, q)), 3) for p, q in PERCENTILES}
             | {"mean": round(float(np.mean(v)), 3)}
             for k, v in stages.items()
-        },
+        }
+
+    n, n_person, stages = timed(0.0)
+    report = {
+        "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "model_backend": est.backend},
+        "frames": n,
+        "frames_with_person": n_person,
+        "stages_ms": stages,
     }
+    if args.rate > 0:
+        print(f"bench: {n} frames back to back done; now {args.frames + 20} paced at {args.rate:g} Hz "
+              f"({(args.frames + 20) / args.rate:.0f} s)", file=sys.stderr)
+        _, _, paced = timed(args.rate)
+        report["paced"] = {"rate_hz": args.rate, "stages_ms": paced}
     text = json.dumps(report, indent=2)
     print(text)
     if args.json:
@@ -221,6 +244,27 @@ def _test_clips(motion_dir: Path) -> list[Path]:
     from model.dataset import find_clips
 
     return find_clips(motion_dir, REPO / "data")["test"]
+
+
+def _estimate_live(pipe, segs: list) -> list:
+    """Poses of the segmented frames as a live session makes them (`server.session`): through a
+    dropout of the person shorter than `Settings.lost_after` frames the estimator coasts (steps
+    with no valid points); at `lost_after` misses the session is lost and the pipeline reset, and
+    frames give no pose until the person is found again."""
+    from server.settings import Settings
+
+    lost_after = Settings().lost_after
+    poses, misses, lost = [], 0, False
+    for seg in segs:
+        poses.append(pipe.estimate(seg, coast=not lost))
+        if seg.found:
+            misses, lost = 0, False
+        else:
+            misses += 1
+            if not lost and misses >= lost_after:
+                lost = True
+                pipe.reset()
+    return poses
 
 
 def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0) -> dict:
@@ -263,7 +307,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         ik = FootContactIK(sk) if use_ik else None
         smoother = PoseSmoother(sk, smoothing[0]) if smoothing and smoothing[0] is not None else None
         pipe = Pipeline(est, ik, smoother=smoother)  # a new pipeline resets the estimator first
-        results = [(None, pipe.estimate(s), None) for s in segs]
+        results = [(None, pose, None) for pose in _estimate_live(pipe, segs)]
         F = len(results)
         pos = np.full((F, sk.n_joints, 3), np.nan)
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))

@@ -63,3 +63,25 @@ def test_infer_writes_one_frame_per_input_frame(short_clip, tmp_path):
     assert n_clip - 3 <= m.n_frames <= n_clip  # from the first frame with a person on
     with pytest.raises(FileNotFoundError, match="no such session"):
         main(["infer", str(tmp_path / "missing.npz"), "-o", str(out), "--checkpoint", str(ck)])
+
+
+def test_bench_reports_back_to_back_and_paced_stages(tmp_path, capsys):
+    """`movin bench` times every stage back to back and at the sensor's pace, as JSON."""
+    import json
+    import time
+
+    from server.cli import main
+
+    out = tmp_path / "bench.json"
+    t0 = time.perf_counter()
+    assert main(["bench", "--frames", "12", "--rate", "40", "--json", str(out)]) == 0
+    elapsed = time.perf_counter() - t0
+    report = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out) == report
+    assert report["machine"]["model_backend"] == "onnx" and report["frames"] == 12
+    for stages in (report["stages_ms"], report["paced"]["stages_ms"]):
+        whole = stages["whole_frame"]
+        assert set(stages) >= {"calibration_apply", "model", "smoothing", "ik", "whole_frame"}
+        assert 0 < whole["p50"] <= whole["p90"] <= whole["p99"]
+    assert report["paced"]["rate_hz"] == 40
+    assert elapsed > 31 / 40  # the paced run really waited for 32 frames at 40 Hz

@@ -81,6 +81,27 @@ def test_coasting_through_a_dropout_and_not_without_a_person(calibrated):
     assert pipe.process(sc.people[2], estimate=False).pose is None and est.steps == 2
 
 
+def test_evaluate_coasts_and_loses_the_person_as_a_live_session_does(calibrated):
+    """`movin evaluate` runs the frames as a session would: a short dropout coasts, `lost_after`
+    misses lose the person (reset, no poses) until they are found again."""
+    from calibration.segment import Segmenter
+    from server.offline import _estimate_live
+    from server.settings import Settings
+
+    sc, _, calibration = calibrated
+    assert Settings().lost_after == 3
+    segmenter = Segmenter(calibration)
+    pattern = "PPPmmPmmmmmP"  # P: the person in view, m: missed
+    segs = [segmenter.apply(sc.people[k] if c == "P" else sc.empty[0]) for k, c in enumerate(pattern)]
+    assert [s.found for s in segs] == [c == "P" for c in pattern]
+    est = FakeEstimator()
+    pipe = Pipeline(est)
+    pipe.set_calibration(calibration)
+    poses = _estimate_live(pipe, segs)
+    assert "".join("-" if p is None else "x" for p in poses) == "xxxxxxxxx--x"  # 3rd miss coasts, then lost
+    assert est.steps == 10 and est.resets == 2  # the first step and the one after the loss start afresh
+
+
 def test_bad_documents_and_parameters_are_refused(calibrated):
     _, calibrator, calibration = calibrated
     doc = calibration.to_dict()
