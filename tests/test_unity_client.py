@@ -87,6 +87,7 @@ def test_core_runner_passes(build):
         "BinarySampleDecodesToTheJsonValues",
         "JsonSampleDecodesToTheSameValues",
         "UnityConversionCommutesWithRotation",
+        "TimestampsPrintAsTheSameDouble",
     ):
         assert f"PASS ProtocolTests.{name}" in proc.stdout or f"PASS MathTests.{name}" in proc.stdout
 

@@ -101,6 +101,17 @@ namespace Movin.Client.Tests
         }
 
         [MovinTest]
+        public static void TimestampsPrintAsTheSameDouble()
+        {
+            // A stream timestamp that Mono's "R" format shortens to a different double.
+            double t = MovinDecoder.DecodeJson("{\"type\": \"pose\", \"seq\": 86, \"timestamp\": 1797202585.8101301, "
+                + "\"root_position\": [0, 0, 0], \"rotations\": [[0, 0, 0, 1]], \"offsets\": [[0, 0, 0]], "
+                + "\"contacts\": [0, 0], \"latency_ms\": {}}").Pose.Timestamp;
+            Check.Equal(4745324821988235564L, BitConverter.DoubleToInt64Bits(t), "decoded timestamp bits");
+            Check.Equal("1797202585.8101301", MovinJson.FormatDouble(t), "formatted timestamp");
+        }
+
+        [MovinTest]
         public static void JsonSampleDecodesToTheSameValues()
         {
             var expected = SampleJson();

@@ -71,6 +71,12 @@ namespace Movin.Client.Core
 
         MovinJson(string text) { _text = text; }
 
+        /// A double as text that parses back to the same double everywhere. G17 always round-trips;
+        /// "R" does not on .NET Framework / Mono (which prints 1797202585.8101301 as
+        /// "1797202585.81013" and, wrongly, parses that back to the same double, so a parse-back
+        /// check cannot catch it).
+        public static string FormatDouble(double v) { return v.ToString("G17", CultureInfo.InvariantCulture); }
+
         public static JsonValue Parse(string text)
         {
             if (text == null) throw new JsonParseException("bad JSON: null text");

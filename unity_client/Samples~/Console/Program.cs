@@ -18,12 +18,7 @@ namespace Movin.Client.Samples
                              + "  --timeout give up after SECONDS (default: none)";
 
         static string F(float v) { return v.ToString("G9", CultureInfo.InvariantCulture); }
-        static string D(double v)
-        {
-            // "R" is short but not always a round trip on .NET Framework / Mono; G17 always is.
-            string s = v.ToString("R", CultureInfo.InvariantCulture);
-            return double.Parse(s, CultureInfo.InvariantCulture) == v ? s : v.ToString("G17", CultureInfo.InvariantCulture);
-        }
+        static string D(double v) { return MovinJson.FormatDouble(v); }
 
         public static int Main(string[] args)
         {
