@@ -307,14 +307,14 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         ik = FootContactIK(sk) if use_ik else None
         smoother = PoseSmoother(sk, smoothing[0]) if smoothing and smoothing[0] is not None else None
         pipe = Pipeline(est, ik, smoother=smoother)  # a new pipeline resets the estimator first
-        results = [(None, pose, None) for pose in _estimate_live(pipe, segs)]
-        F = len(results)
+        poses = _estimate_live(pipe, segs)
+        F = len(poses)
         pos = np.full((F, sk.n_joints, 3), np.nan)
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
         root = np.full((F, 3), np.nan)
         contacts = np.zeros((F, 2))
         last = None
-        for k, (_, p, _) in enumerate(results):
+        for k, p in enumerate(poses):
             last = p if p is not None else last
             if last is None:
                 continue
