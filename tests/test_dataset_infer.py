@@ -85,3 +85,30 @@ def test_bench_reports_back_to_back_and_paced_stages(tmp_path, capsys):
         assert 0 < whole["p50"] <= whole["p90"] <= whole["p99"]
     assert report["paced"]["rate_hz"] == 40
     assert elapsed > 31 / 40  # the paced run really waited for 32 frames at 40 Hz
+
+
+def test_evaluate_scores_every_row_on_a_clip(short_clip, tmp_path, capsys):
+    """`movin evaluate --bvh`: the model's rows and the baseline's, beside the paper's, as JSON and a plot."""
+    import json
+
+    from server.cli import main
+
+    out, plot = tmp_path / "eval.json", tmp_path / "per_joint.png"
+    assert main(["evaluate", "--bvh", str(short_clip), "--json", str(out), "--plot", str(plot)]) == 0
+    table = capsys.readouterr().out
+    assert "MOVIN (paper, Table 2)" in table and "non-learned baseline" in table
+    doc = json.loads(out.read_text())
+    assert doc["clips"] == [short_clip.name]
+    rows = doc["rows"]
+    assert set(rows) == {"MOVIN (ours)", "MOVIN (ours), no IK", "MOVIN (ours), no IK, no smoothing",
+                         "non-learned baseline"}
+    for row in rows.values():
+        assert row["frames_total"] == 40 and row["n_frames"] + row["frames_without_pose"] == 40
+        for key in ("joint_pos_cm", "joint_rot_deg", "pelvis_pos_cm", "pelvis_rot_deg", "jitter_ratio",
+                    "contact_acc_pct", "foot_slide_cm"):
+            assert np.isfinite(row[key]), key
+        assert len(row["per_joint"]["pos_cm"]) == len(row["per_joint"]["names"]) == 20
+    # smoothing lowers the jitter; IK changes only the legs, so pelvis errors are the same without it
+    assert rows["MOVIN (ours), no IK"]["jitter"] < rows["MOVIN (ours), no IK, no smoothing"]["jitter"]
+    assert rows["MOVIN (ours)"]["pelvis_pos_cm"] == rows["MOVIN (ours), no IK"]["pelvis_pos_cm"]
+    assert plot.stat().st_size > 10_000
