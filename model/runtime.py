@@ -146,11 +146,18 @@ class _OnnxGraphs:
             _export(_Generate(model), gen, GENERATE_INPUTS, ("x_hat", "g_hat")), options,
             providers=["CPUExecutionProvider"])
 
+        # The exporter drops inputs a variant never reads (the previous pose without
+        # autoregression): feed each graph only the inputs it declares.
+        self._encode_inputs = {i.name for i in self._encode.get_inputs()}
+        self._generate_inputs = {i.name for i in self._generate.get_inputs()}
+
     def encode(self, *arrays: np.ndarray) -> np.ndarray:
-        return self._encode.run(None, dict(zip(ENCODE_INPUTS, arrays, strict=True)))[0][0]
+        feed = {k: a for k, a in zip(ENCODE_INPUTS, arrays, strict=True) if k in self._encode_inputs}
+        return self._encode.run(None, feed)[0][0]
 
     def generate(self, *arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x_hat, g_hat = self._generate.run(None, dict(zip(GENERATE_INPUTS, arrays, strict=True)))
+        feed = {k: a for k, a in zip(GENERATE_INPUTS, arrays, strict=True) if k in self._generate_inputs}
+        x_hat, g_hat = self._generate.run(None, feed)
         return x_hat, g_hat
 
 

@@ -150,6 +150,24 @@ def test_compiled_live_step_matches_the_eager_model(tiny_run, backend):
         np.testing.assert_allclose(a.rotations, b.rotations, atol=1e-5)
 
 
+@pytest.mark.parametrize("variant", [{"autoregressive": False}, {"history": [0]}])
+def test_onnx_live_step_of_the_ablations_matches_eager(variant):
+    """The ablation variants export too (without autoregression the previous pose is not an input)."""
+    from model.features import Normaliser
+    from model.runtime import PoseEstimator
+
+    torch.manual_seed(1)
+    model = MovinCVAE(MovinConfig.from_dict(variant))
+    norm = Normaliser(np.zeros(G_DIM), np.ones(G_DIM), np.zeros((len(LOCAL_JOINTS), X_DIM)),
+                      np.ones((len(LOCAL_JOINTS), X_DIM)))
+    fast, eager = PoseEstimator(model, norm, backend="onnx"), PoseEstimator(model, norm, backend="eager")
+    rng = np.random.default_rng(4)
+    for k in range(8):
+        pts = (rng.normal(size=(256, 3)) * 0.3 + [0.02 * k, 1, 3]).astype(np.float32)
+        valid = np.arange(256) < 200
+        np.testing.assert_allclose(fast.step(pts, valid).positions, eager.step(pts, valid).positions, atol=1e-5)
+
+
 def test_default_backend_is_onnx_runtime_and_unknown_ones_are_refused(tiny_run):
     from model.runtime import PoseEstimator
 
