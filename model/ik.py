@@ -151,7 +151,7 @@ def two_bone_ik(
     knee_new = float(np.arccos(np.clip((l_ab**2 + l_bc**2 - l_at**2) / (2 * l_ab * l_bc), -1.0, 1.0)))
     r_hip = _rot(axis, hip_new - hip_now)
     r_knee = _rot(axis, knee_new - knee_now)  # about the knee, after the hip's turn (same axis)
-    hip_rot = _qmul(r_hip, np.asarray(g_hip_rot, dtype=np.float64))
+    hip_rot = _qmul(r_hip, g_hip_rot)
     knee_rot = _qmul(r_knee, _qmul(r_hip, g_knee_rot))
     knee = a + quat_apply_one(r_hip, b - a)
     foot = knee + quat_apply_one(_qmul(r_knee, r_hip), c - b)

@@ -48,7 +48,7 @@ class CheckpointError(ValueError):
 
 
 def load_checkpoint(path: str | Path | None = None) -> dict:
-    path = Path(path) if path else SHIPPED
+    path = Path(path) if path is not None else SHIPPED
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist (train one with `movin train`)")
     ck = torch.load(path, map_location="cpu", weights_only=False)
@@ -89,13 +89,17 @@ def _trace(module: nn.Module, example: tuple) -> torch.jit.ScriptModule:
         return torch.jit.freeze(traced)
 
 
-def _examples(cfg: MovinConfig, norm: Normaliser, P: int) -> tuple[tuple, tuple]:
-    """Batch-1 example inputs of the encoder and the generator (P: the encoder's feature width)."""
+def _examples(model: MovinCVAE, norm: Normaliser) -> tuple[tuple, tuple]:
+    """Batch-1 example inputs of the encoder and of the generator (whose feature width P is the
+    encoder's output, found by running it once)."""
+    cfg = model.cfg
     (s1, _, k1), (s2, _, k2) = cfg.sa1, cfg.sa2
     H = len(cfg.history)
     enc = (torch.zeros(1, cfg.n_points, 3), torch.zeros(1, s1, dtype=torch.long),
            torch.zeros(1, s1, k1, dtype=torch.long), torch.zeros(1, s2, dtype=torch.long),
            torch.zeros(1, s2, k2, dtype=torch.long))
+    with torch.inference_mode(False), torch.no_grad():
+        P = model.frame_encoder(*enc).shape[-1]
     gen = (torch.zeros(1, H, P), torch.zeros(1, H, 3), torch.ones(1, H),
            torch.zeros((1,) + norm.x_mean.shape), torch.zeros(1, len(norm.g_mean)), torch.zeros(1, cfg.latent))
     return enc, gen
@@ -107,11 +111,9 @@ class _TorchGraphs:
     def __init__(self, model: MovinCVAE, norm: Normaliser, *, jit: bool):
         self._encode, self._generate = model.frame_encoder, _Generate(model)
         if jit:
+            enc, gen = _examples(model, norm)
             with torch.inference_mode(False), torch.no_grad():
-                enc, _ = _examples(model.cfg, norm, 1)
-                self._encode = _trace(self._encode, enc)
-                _, gen = _examples(model.cfg, norm, self._encode(*enc).shape[-1])
-                self._generate = _trace(self._generate, gen)
+                self._encode, self._generate = _trace(self._encode, enc), _trace(self._generate, gen)
 
     @torch.inference_mode()
     def encode(self, *arrays: np.ndarray) -> np.ndarray:
@@ -136,10 +138,7 @@ class _OnnxGraphs:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-wait between frames
         options.log_severity_level = 3
-        enc, _ = _examples(model.cfg, norm, 1)
-        with torch.no_grad():
-            P = model.frame_encoder(*enc).shape[-1]
-        _, gen = _examples(model.cfg, norm, P)
+        enc, gen = _examples(model, norm)
         self._encode = ort.InferenceSession(
             _export(model.frame_encoder, enc, ENCODE_INPUTS, ("feat",)), options, providers=["CPUExecutionProvider"])
         self._generate = ort.InferenceSession(
