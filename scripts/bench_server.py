@@ -21,6 +21,7 @@ import asyncio
 import json
 import os
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -139,26 +140,36 @@ async def calibrate(srv: Server, sensor: str, ws, empty: list[np.ndarray]) -> No
 
 
 async def pose_reader(srv: Server, sensor: str, latencies: list[float], seqs: list[int], ready: asyncio.Event,
-                      stop: asyncio.Event, fmt: str) -> None:
+                      stop: asyncio.Event, fmt: str, window: dict) -> None:
+    """Read poses until ``stop``; keep those that arrive after ``window["start"]``.
+
+    Each message is stamped the moment this client has it and decoded only after the run, so that
+    the clients sharing this event loop do not add their JSON parsing (or a timeout wrapper per
+    message) to each other's latency."""
+    arrivals: list[tuple[float, str | bytes]] = []
     async with connect(f"{srv.ws}/ws/pose/{sensor}?format={fmt}", max_size=None) as ws:
         skeleton = decode_message(await ws.recv())
         assert skeleton["type"] == "skeleton"
         ready.set()
-        while not stop.is_set():
-            try:
-                raw = await asyncio.wait_for(ws.recv(), 0.5)
-            except asyncio.TimeoutError:
-                continue
-            arrived = time.time()
-            if isinstance(raw, bytes):  # binary: timestamp at a fixed offset (docs/protocol.md)
-                import struct
+        closer = asyncio.ensure_future(_close_on(stop, ws))
+        async for raw in ws:  # ends when `stop` closes the connection
+            arrivals.append((time.time(), raw))
+        await closer
+    for arrived, raw in arrivals:
+        if arrived < window["start"]:
+            continue
+        if isinstance(raw, bytes):  # binary: timestamp at a fixed offset (docs/protocol.md)
+            seq, ts = struct.unpack_from("<Id", raw, 12)
+        else:
+            msg = json.loads(raw)
+            seq, ts = msg["seq"], msg["timestamp"]
+        latencies.append((arrived - ts) * 1e3)
+        seqs.append(seq)
 
-                seq, ts = struct.unpack_from("<Id", raw, 12)
-            else:
-                msg = json.loads(raw)
-                seq, ts = msg["seq"], msg["timestamp"]
-            latencies.append((arrived - ts) * 1e3)
-            seqs.append(seq)
+
+async def _close_on(stop: asyncio.Event, ws) -> None:
+    await stop.wait()
+    await ws.close()
 
 
 async def run_case(srv: Server, n_sensors: int, clients_per_sensor: int, seconds: float, warmup: float,
@@ -173,11 +184,13 @@ async def run_case(srv: Server, n_sensors: int, clients_per_sensor: int, seconds
     seqs = {s: [[] for _ in range(clients_per_sensor)] for s in sensors}
     readies = []
     readers = []
+    window = {"start": float("inf")}
     for s in sensors:
         for c in range(clients_per_sensor):
             ready = asyncio.Event()
             readies.append(ready)
-            readers.append(asyncio.ensure_future(pose_reader(srv, s, lat[s][c], seqs[s][c], ready, stop_read, fmt)))
+            readers.append(asyncio.ensure_future(pose_reader(srv, s, lat[s][c], seqs[s][c], ready, stop_read, fmt,
+                                                             window)))
     await asyncio.gather(*(r.wait() for r in readies))
     sent = {s: [] for s in sensors}
     senders = [asyncio.ensure_future(pace(ws, people, stop_send, sent[s]))
@@ -185,10 +198,8 @@ async def run_case(srv: Server, n_sensors: int, clients_per_sensor: int, seconds
     await asyncio.sleep(warmup)
     async with httpx.AsyncClient(base_url=srv.url) as http:
         metrics_start = (await http.get("/api/metrics")).text
-    for s in sensors:  # measure from here on
-        for c in range(clients_per_sensor):
-            lat[s][c].clear()
-            seqs[s][c].clear()
+    window["start"] = time.time()  # measure from here on
+    for s in sensors:
         sent[s].clear()
     await asyncio.sleep(seconds)
     stop_send.set()

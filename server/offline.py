@@ -247,23 +247,20 @@ def _test_clips(motion_dir: Path) -> list[Path]:
 
 
 def _estimate_live(pipe, segs: list) -> list:
-    """Poses of the segmented frames as a live session makes them (`server.session`): through a
-    dropout of the person shorter than `Settings.lost_after` frames the estimator coasts (steps
-    with no valid points); at `lost_after` misses the session is lost and the pipeline reset, and
-    frames give no pose until the person is found again."""
+    """Poses of the segmented frames as a live session makes them: coasting through a short
+    dropout of the person, lost and reset at `Settings.lost_after` misses (`server.pipeline.Dropout`,
+    the session's own rule)."""
+    from server.pipeline import Dropout
     from server.settings import Settings
 
-    lost_after = Settings().lost_after
-    poses, misses, lost = [], 0, False
+    dropout, tracking, poses = Dropout(Settings().lost_after), True, []
     for seg in segs:
-        poses.append(pipe.estimate(seg, coast=not lost))
-        if seg.found:
-            misses, lost = 0, False
-        else:
-            misses += 1
-            if not lost and misses >= lost_after:
-                lost = True
-                pipe.reset()
+        poses.append(pipe.estimate(seg, coast=tracking))
+        if dropout.update(seg.found, tracking=tracking):
+            tracking = False
+            pipe.reset()
+        elif seg.found:
+            tracking = True
     return poses
 
 

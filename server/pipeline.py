@@ -32,6 +32,32 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
+class Dropout:
+    """The live rule for a person who drops out of view, shared by the session (``server.session``)
+    and ``movin evaluate`` (``server.offline``), so that both make the same poses.
+
+    Through fewer than ``lost_after`` frames in a row without the person a tracking session coasts
+    (the estimator steps with no valid points); the ``lost_after``-th miss loses the person (the
+    session goes ``lost`` and resets its pipeline, so the next person starts from a fresh history),
+    and frames give no pose until the person is found again.
+    """
+
+    def __init__(self, lost_after: int) -> None:
+        self.lost_after = lost_after
+        self.misses = 0
+
+    def update(self, found: bool, *, tracking: bool) -> bool:
+        """Count one frame; True when a session that is ``tracking`` must now go lost."""
+        if found:
+            self.misses = 0
+            return False
+        self.misses += 1
+        return tracking and self.misses >= self.lost_after
+
+    def clear(self) -> None:
+        self.misses = 0
+
+
 @dataclass(frozen=True)
 class PipelineOutput:
     w_points: np.ndarray | None  # (N, 3) world; None before calibration

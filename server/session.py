@@ -29,6 +29,7 @@ import numpy as np
 
 from server.hub import FrameResult, Hub
 from server.metrics import Metrics, labels
+from server.pipeline import Dropout
 
 log = logging.getLogger(__name__)
 
@@ -138,9 +139,8 @@ class Session:
         self._queue_size = queue_size
         self._cond = threading.Condition()
         self._recent: deque[np.ndarray] = deque(maxlen=recent_frames)
-        self._lost_after = lost_after
         self._capture_timeout_s = capture_timeout_s
-        self._misses = 0
+        self._dropout = Dropout(lost_after)
         self._seq = 0
         self._job: CaptureJob | None = None
         self._last_job: CaptureJob | None = None
@@ -227,7 +227,7 @@ class Session:
         if self._job is not None and self._job.status in ("capturing", "fitting"):
             raise SessionBusy(f"session {self.sensor!r}: a calibration capture ({self._job.id}) is running")
         self.pipeline.set_calibration(calibration)
-        self._misses = 0
+        self._dropout.clear()
         state = self.machine.state
         if calibration is None:
             if state != SessionState.UNCALIBRATED:
@@ -274,7 +274,7 @@ class Session:
             self._finish_job(job, "failed", str(e))
             return
         self.pipeline.set_calibration(calibration)
-        self._misses = 0
+        self._dropout.clear()
         self._finish_job(job, "done", None)
 
     def _finish_job(self, job: CaptureJob, status: str, error: str | None) -> None:
@@ -357,15 +357,11 @@ class Session:
 
     def _track_transition(self, found: bool) -> None:
         state = self.machine.state
-        if found:
-            self._misses = 0
-            if state == SessionState.LOST:
-                self.machine.to(SessionState.TRACKING, expect=SessionState.LOST)
-            return
-        self._misses += 1
-        if state == SessionState.TRACKING and self._misses >= self._lost_after:
+        if self._dropout.update(found, tracking=state == SessionState.TRACKING):
             self.machine.to(SessionState.LOST, expect=SessionState.TRACKING)
             self.pipeline.reset()  # the next person starts from a fresh pose history
+        elif found and state == SessionState.LOST:
+            self.machine.to(SessionState.TRACKING, expect=SessionState.LOST)
 
     def describe(self) -> dict[str, Any]:
         job = self._last_job

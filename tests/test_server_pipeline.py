@@ -7,7 +7,7 @@ import pytest
 from server_doubles import FakeEstimator, scene
 
 from calibration.errors import CalibrationError
-from server.pipeline import Calibrator, Pipeline
+from server.pipeline import Calibrator, Dropout, Pipeline
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +100,16 @@ def test_evaluate_coasts_and_loses_the_person_as_a_live_session_does(calibrated)
     poses = _estimate_live(pipe, segs)
     assert "".join("-" if p is None else "x" for p in poses) == "xxxxxxxxx--x"  # 3rd miss coasts, then lost
     assert est.steps == 10 and est.resets == 2  # the first step and the one after the loss start afresh
+
+
+def test_dropout_rule_loses_a_tracked_person_at_the_lost_after_th_miss():
+    d = Dropout(3)
+    assert [d.update(False, tracking=True) for _ in range(2)] == [False, False]  # coasting
+    assert d.update(True, tracking=True) is False and d.misses == 0  # found again: the count restarts
+    assert [d.update(False, tracking=True) for _ in range(3)] == [False, False, True]
+    assert d.update(False, tracking=False) is False  # already lost: nothing more to do
+    d.clear()
+    assert d.misses == 0
 
 
 def test_bad_documents_and_parameters_are_refused(calibrated):
