@@ -102,8 +102,9 @@ def decode_pose(
     root_pos = g[:3] + centroid * np.array([1.0, 0.0, 1.0])
     J = len(BANDAI_JOINTS)
     mats = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()  # (J, 3, 3) local rotation matrices
-    mats[HIPS] = matrix_from_sixd(g[3:9].astype(np.float64))
-    mats[LOCAL_INDEX] = matrix_from_sixd(x[:, 3:9].astype(np.float64))
+    sixd = np.concatenate([g[None, 3:9], x[:, 3:9]]).astype(np.float64)  # the pelvis', then the 20 local joints'
+    m = matrix_from_sixd(sixd)
+    mats[HIPS], mats[LOCAL_INDEX] = m[0], m[1:]
     rotations = quat_from_matrix(mats)
     offsets = offsets_from_local(skeleton, x[:, :3].astype(np.float64))
     # joint_Root (identity) sits on the floor under the pelvis, where FK through the rest pelvis
