@@ -146,18 +146,22 @@ class _OnnxGraphs:
             providers=["CPUExecutionProvider"])
 
         # The exporter drops inputs a variant never reads (the previous pose without
-        # autoregression): feed each graph only the inputs it declares.
-        self._encode_inputs = {i.name for i in self._encode.get_inputs()}
-        self._generate_inputs = {i.name for i in self._generate.get_inputs()}
+        # autoregression): each graph is fed only the inputs it declares, found once here.
+        self._encode_feed = _declared(self._encode, ENCODE_INPUTS)
+        self._generate_feed = _declared(self._generate, GENERATE_INPUTS)
 
     def encode(self, *arrays: np.ndarray) -> np.ndarray:
-        feed = {k: a for k, a in zip(ENCODE_INPUTS, arrays, strict=True) if k in self._encode_inputs}
-        return self._encode.run(None, feed)[0][0]
+        return self._encode.run(None, {k: arrays[i] for i, k in self._encode_feed})[0][0]
 
     def generate(self, *arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        feed = {k: a for k, a in zip(GENERATE_INPUTS, arrays, strict=True) if k in self._generate_inputs}
-        x_hat, g_hat = self._generate.run(None, feed)
+        x_hat, g_hat = self._generate.run(None, {k: arrays[i] for i, k in self._generate_feed})
         return x_hat, g_hat
+
+
+def _declared(session, names: tuple[str, ...]) -> tuple[tuple[int, str], ...]:
+    """(position, name) of the inputs among ``names`` that an ONNX Runtime session declares."""
+    declared = {i.name for i in session.get_inputs()}
+    return tuple((i, k) for i, k in enumerate(names) if k in declared)
 
 
 def _export(module: nn.Module, example: tuple, inputs: tuple[str, ...], outputs: tuple[str, ...]) -> bytes:
