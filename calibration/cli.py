@@ -28,48 +28,33 @@ from model.sensor import SensorSpec
 
 
 class Session:
-    """The parts of a session file calibration uses, validated."""
+    """The parts of a session file calibration uses (``sim.session_file.SessionFile`` checks them)."""
 
     def __init__(self, path: str | Path):
-        path = Path(path)
+        from sim.session_file import SessionFile, SessionFileError
+
         try:
-            npz = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise CalibrationError(f"cannot read session {str(path)!r}: {e}") from e
-        with npz:
-            missing = [k for k in ("points", "frame_offsets") if k not in npz.files]
-            if missing:
-                raise CalibrationError(f"session {str(path)!r} is missing keys {missing}")
-            self.points = np.asarray(npz["points"], dtype=np.float32)  # (P, 3) sensor frame
-            self.offsets = np.asarray(npz["frame_offsets"], dtype=np.int64)  # (F+1,)
-            self.foreground = np.asarray(npz["foreground"], dtype=bool) if "foreground" in npz.files else None
-            self.empty_frames = int(npz["empty_frames"]) if "empty_frames" in npz.files else 0
-            self.sensor = SensorSpec.from_json(str(npz["sensor"])) if "sensor" in npz.files else SensorSpec()
-            self.T_world_sensor = (
-                np.asarray(npz["T_world_sensor"], dtype=np.float64) if "T_world_sensor" in npz.files else None
-            )
-            self.floor_y = float(npz["floor_y"]) if "floor_y" in npz.files else 0.0
-        if self.points.ndim != 2 or self.points.shape[1] != 3:
-            raise CalibrationError(f"session 'points' has shape {self.points.shape}, expected (P, 3)")
-        o = self.offsets
-        if o.ndim != 1 or len(o) < 1 or o[0] != 0 or o[-1] != len(self.points) or (np.diff(o) < 0).any():
-            raise CalibrationError(
-                f"session 'frame_offsets' (shape {o.shape}) does not index the {len(self.points)} points"
-            )
-        if self.foreground is not None and self.foreground.shape != (len(self.points),):
-            raise CalibrationError(
-                f"session 'foreground' has shape {self.foreground.shape}, expected ({len(self.points)},)"
-            )
+            sf = SessionFile.load(path)
+        except SessionFileError as e:
+            raise CalibrationError(str(e)) from None
+        self.file = sf
+        self.points = sf.points  # (P, 3) sensor frame
+        self.offsets = sf.offsets  # (F+1,)
+        self.foreground = sf.foreground
+        self.empty_frames = sf.empty_frames
+        self.sensor = sf.sensor or SensorSpec()
+        self.T_world_sensor = sf.T_world_sensor
+        self.floor_y = float(sf["floor_y"]) if "floor_y" in sf else 0.0
 
     @property
     def n_frames(self) -> int:
-        return len(self.offsets) - 1
+        return self.file.n_frames
 
     def frame(self, i: int) -> np.ndarray:
-        return self.points[self.offsets[i] : self.offsets[i + 1]]
+        return self.file.frame(i)
 
     def frame_slice(self, i: int) -> slice:
-        return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
+        return self.file.frame_slice(i)
 
 
 def parse_frames(text: str | None, n_frames: int, default: range | None = None) -> range:

@@ -116,9 +116,11 @@ def evaluate_session(
             motion, seed=sim_seed, empty_frames=empty, body="random", room="random", dropout=0.01, **mount
         )
     spec = SensorSpec.from_json(str(session["sensor"]))
-    points, offsets, truth = session["points"], session["frame_offsets"], session["foreground"]
-    frames = [points[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
-    truth_frames = [truth[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
+    from sim.session_file import SessionFile
+
+    sf = SessionFile(session)
+    frames = sf.frames()
+    truth_frames = [sf.foreground[sf.frame_slice(i)] for i in range(sf.n_frames)]
     T_true = session["T_world_sensor"]
     s_up_true = T_true[:3, :3].T @ np.array([0.0, 1.0, 0.0])
     height_true = float(T_true[1, 3] - float(session["floor_y"]))

@@ -17,6 +17,7 @@ import numpy as np
 
 from model.config import LOCAL_JOINTS
 from model.kinematics import fk_positions_from_matrices, forward_kinematics
+from model.pose import HIPS, local_translations
 from model.rotations import (
     axis_angle_from_quat,
     matrix_from_quat,
@@ -30,7 +31,6 @@ from model.rotations import (
 from model.skeleton import BANDAI_JOINTS, Skeleton
 
 LOCAL_INDEX = np.array([BANDAI_JOINTS.index(n) for n in LOCAL_JOINTS])
-HIPS = 1
 
 
 def pose_features(
@@ -46,10 +46,7 @@ def pose_features(
     pelvis' local rotation is global; contacts (F, 2); centroids (F, 3) point-cloud centroids.
     Velocities of frame 0 are zero.
     """
-    F, J = l_rotations.shape[:2]
-    l_trans = np.broadcast_to(skeleton.offsets, (F, J, 3)).copy()
-    l_trans[:, HIPS] = root_positions
-    l_trans[:, 0] = 0.0
+    l_trans = local_translations(root_positions, l_rotations, skeleton.offsets, root="origin")
     g_pos, g_rot = forward_kinematics(skeleton.parents, l_trans, l_rotations)
     root_q = g_rot[:, HIPS]
     c_pos = quat_apply(quat_inv(root_q)[:, None], g_pos - g_pos[:, HIPS : HIPS + 1])[:, LOCAL_INDEX]  # (F, 20, 3)
@@ -107,10 +104,8 @@ def decode_pose(
     mats[HIPS], mats[LOCAL_INDEX] = m[0], m[1:]
     rotations = quat_from_matrix(mats)
     offsets = offsets_from_local(skeleton, x[:, :3].astype(np.float64))
-    # joint_Root (identity) sits on the floor under the pelvis, where FK through the rest pelvis
-    # offset lands on the pelvis: the stream's root (docs/protocol.md) and a root-motion root.
-    l_trans = offsets.copy()
-    l_trans[0] = root_pos - offsets[HIPS]
+    # joint_Root (identity) on the floor under the pelvis: the wire form (model.pose).
+    l_trans = local_translations(root_pos, rotations, offsets, root="floor")
     positions = fk_positions_from_matrices(skeleton.parents, l_trans, mats)
     return {
         "root_position": root_pos,

@@ -9,7 +9,7 @@ is a slerp towards the new one by the filter's alpha. Bone offsets (the body's d
 do not change during a take) get a fixed slow low-pass; contacts pass through. Positions are
 recomputed by forward kinematics, so they stay consistent with the rotations.
 
-It runs between the model and the foot-contact IK (`server.pipeline.Pipeline`), in about 0.2 ms
+It runs between the model and the foot-contact IK (`tracker.LiveTracker`), in about 0.2 ms
 a frame (`movin bench`), and adds no frame of latency: it never waits for a future frame.
 """
 
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.kinematics import fk_positions_from_matrices
-from model.pose import PoseFrame
+from model.pose import PoseFrame, local_translations
 from model.rotations import matrix_from_quat, quat_angle, quat_slerp
 from model.skeleton import Skeleton
 
@@ -66,7 +66,6 @@ class PoseSmoother:
         self.config = config
         self.dt = 1.0 / config.rate_hz
         self._a_d = float(_alpha(config.d_cutoff, self.dt))  # the speed estimates' fixed weight
-        self._hips = skeleton.index("Hips")
         self.reset()
 
     def reset(self) -> None:
@@ -96,8 +95,7 @@ class PoseSmoother:
         self._root_speed += a_d * (root_speed - self._root_speed)
         self._root = self._root + _alpha(c.root_min_cutoff + c.root_beta * self._root_speed, dt) * (root - self._root)
         self._offsets = self._offsets + c.offsets_alpha * (offsets - self._offsets)
-        l_trans = self._offsets.copy()
-        l_trans[0] = self._root - self._offsets[self._hips]  # joint_Root on the floor under the pelvis
+        l_trans = local_translations(self._root, self._rot, self._offsets, root="floor")
         positions = fk_positions_from_matrices(self.skeleton.parents, l_trans, matrix_from_quat(self._rot))
         return dataclasses.replace(
             frame, rotations=self._rot.copy(), root_position=self._root.copy(), offsets=self._offsets.copy(),

@@ -8,6 +8,8 @@ errors the lower layers raise to HTTP statuses::
     SessionBusy / InvalidTransition / no frames yet       -> 409
     unknown sensor                                        -> 404
 
+and, for every route, the domain errors of ``server.errors`` and ``server.recorder`` (``HTTP_STATUS``).
+
 Outputs plug into the hub: ``server.viewer``, ``server.recordings`` and ``server.vmc`` each expose
 ``install(app, hub, settings)``, called here when the module exists. ``app.state.movin`` is the
 ``Server`` (for outputs that need sessions or calibrations); callbacks appended to
@@ -33,28 +35,33 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
+from calibration.calibrator import Calibrator
 from server import ingest, stream
 from server.auth import authorize_websocket, require_token
+from server.errors import Conflict, Failed, NotFound
 from server.hub import Hub
 from server.metrics import Metrics, labels
-from server.pipeline import Calibrator, Pipeline, load_estimator, make_smoother
 from server.protocol import PROTOCOL_VERSION, skeleton_message
+from server.recorder import RecordingError
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
+from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_smoother
 
 log = logging.getLogger(__name__)
 
 VERSION = "0.1.0"
 OUTPUT_MODULES = ("server.viewer", "server.recordings", "server.vmc")
 
-EstimatorFactory = Callable[[], tuple[Any, Any]]  # () -> (estimator, ik or None)
+HTTP_STATUS: dict[type[Exception], int] = {NotFound: 404, Conflict: 409, RecordingError: 422, Failed: 500}
+
+EstimatorFactory = Callable[[], tuple[Estimator, PoseFilter | None]]  # () -> (estimator, ik or None)
 
 
 class Server:
     """Everything live: one per app. Thread-safe where the pipeline threads touch it."""
 
     def __init__(self, settings: Settings, *, estimator_factory: EstimatorFactory | None = None,
-                 segmenter_factory: Any = None) -> None:
+                 segmenter_factory: SegmenterFactory | None = None) -> None:
         self.settings = settings
         self.hub = Hub()
         self.metrics = Metrics()
@@ -65,7 +72,7 @@ class Server:
         self.on_shutdown: list[Callable[[], Any]] = []
         self._estimator_factory = estimator_factory or (lambda: load_estimator(settings.checkpoint))
         self._segmenter_factory = segmenter_factory
-        self._spare: list[tuple[Any, Any]] = []
+        self._spare: list[tuple[Estimator, PoseFilter | None]] = []
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()  # short critical sections only (the event loop takes it)
         self._create_lock = threading.Lock()
@@ -121,12 +128,12 @@ class Server:
                 spare = self._spare.pop() if self._spare else None
             estimator, ik = spare if spare is not None else self._estimator_factory()
             smoother = make_smoother(estimator) if self.settings.smoothing else None
-            pipeline = Pipeline(estimator, ik, self._segmenter_factory, smoother)
+            tracker = LiveTracker(estimator, ik=ik, smoother=smoother, segmenter_factory=self._segmenter_factory,
+                                  lost_after=self.settings.lost_after, sensor=sensor)
             session = Session(
-                sensor, hub=self.hub, metrics=self.metrics, pipeline=pipeline, calibrator=self.calibrator,
+                sensor, hub=self.hub, metrics=self.metrics, tracker=tracker, calibrator=self.calibrator,
                 queue_size=self.settings.session_queue, recent_frames=self.settings.recent_frames,
-                lost_after=self.settings.lost_after, capture_timeout_s=self.settings.capture_timeout_s,
-                calibration=self.calibrator.load(sensor),
+                capture_timeout_s=self.settings.capture_timeout_s, calibration=self.calibrator.load(sensor),
             )
             session.start()
             with self._lock:
@@ -268,7 +275,7 @@ def _calibration_error(e: Exception) -> HTTPException:
 # --- the app -------------------------------------------------------------------------------------
 
 def create_app(settings: Settings | None = None, *, estimator_factory: EstimatorFactory | None = None,
-               segmenter_factory: Any = None, sources: list[Any] | None = None) -> FastAPI:
+               segmenter_factory: SegmenterFactory | None = None, sources: list[Any] | None = None) -> FastAPI:
     """The MOVIN server app. ``estimator_factory`` and ``segmenter_factory`` exist for tests;
     production uses the shipped model (``Settings.checkpoint``) and ``calibration.segment``.
     ``sources`` are started with the app (see ``server.sources``)."""
@@ -302,10 +309,19 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
     app.state.settings = settings
     app.state.movin = server
     app.state.hub = server.hub
+    for error, status in HTTP_STATUS.items():
+        app.add_exception_handler(error, _status_handler(status))
     app.include_router(_api(server))
     _websockets(app, server)
     _install_outputs(app, server)
     return app
+
+
+def _status_handler(status: int) -> Callable[[Any, Exception], Any]:
+    async def handler(request: Any, error: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(error)}, status_code=status)
+
+    return handler
 
 
 async def _call(callback: Callable[[], Any]) -> None:

@@ -19,9 +19,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "segment": ("calibration.cli", "Segment the person in every frame of a session."),
     "dataset": ("model.cli", "Build the training cache from BVH clips."),
     "train": ("model.cli", "Train the MOVIN model."),
-    "infer": ("server.offline", "Run the live pipeline offline on a session or recording, write BVH."),
-    "evaluate": ("server.offline", "Evaluate on the test split; tables like the paper's."),
-    "bench": ("server.offline", "Per-stage latency percentiles of the per-frame pipeline."),
+    "infer": ("server.offline", "Run the live tracker offline on a session or recording, write BVH."),
+    "evaluate": ("evaluation.evaluate", "Evaluate on the test split; tables like the paper's."),
+    "bench": ("evaluation.bench", "Per-stage latency percentiles of the live tracker."),
 }
 
 

@@ -11,8 +11,8 @@ The contract the outputs (pose WebSocket, points feed, VMC, recorder) code again
 - an exception raised by ``offer`` is logged and counted, never propagated: one broken output
   does not stop the pipeline or the other outputs.
 
-A ``FrameResult`` is immutable and shared by every subscriber; its arrays must be treated as
-read-only (they are flagged so).
+A ``FrameResult`` (``tracker.FrameResult``) is immutable and shared by every subscriber; its arrays
+must be treated as read-only (they are flagged so).
 """
 
 from __future__ import annotations
@@ -21,32 +21,14 @@ import asyncio
 import itertools
 import logging
 import threading
-from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
-import numpy as np
-
-if TYPE_CHECKING:  # the model package is imported lazily by the pipeline, not by the fan-out
-    from model.runtime import PoseFrame
+from server.queues import AsyncDropQueue
+from tracker import FrameResult
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """One ingest frame after the pipeline, as every output sees it."""
-
-    sensor: str
-    seq: int  # per-sensor ingest counter; gaps mean frames dropped before processing
-    timestamp: float  # the ingest frame's timestamp (seconds), echoed unchanged
-    s_points: np.ndarray  # (N, 3) float32 raw returns, sensor frame (x fwd, y left, z up)
-    w_points: np.ndarray | None  # (N, 3) float32 world frame; None before ground calibration
-    foreground: np.ndarray | None  # (N,) bool person mask; None when not segmented
-    pose: PoseFrame | None  # None when no person was found or the sensor is not calibrated
-    latency_ms: dict[str, float]  # per stage ("queue", "segment", "model", "ik") + "total"
-    state: str  # the session's state after this frame (see server.session.SessionState)
-    received: float = field(default=0.0, compare=False)  # time.perf_counter() at ingest
 
 
 class Subscriber(Protocol):
@@ -126,68 +108,46 @@ class Hub:
 
 
 class AsyncQueueSubscriber:
-    """Bridges the pipeline thread to one asyncio consumer with a bounded drop-oldest queue.
+    """Bridges the pipeline thread to one asyncio consumer with a bounded drop-oldest queue
+    (``server.queues.AsyncDropQueue``).
 
-    ``offer`` (any thread) appends and wakes the consumer; when ``maxsize`` results are waiting,
+    ``offer`` (any thread) queues and wakes the consumer; when ``maxsize`` results are waiting,
     the oldest is discarded and ``dropped`` counts it. ``await get()`` (the loop's thread)
     returns the oldest waiting result. ``accept`` filters results before they are queued.
     """
 
     def __init__(self, loop: asyncio.AbstractEventLoop, maxsize: int = 4,
-                 accept: Any = None, on_drop: Any = None) -> None:
+                 accept: Callable[[FrameResult], bool] | None = None,
+                 on_drop: Callable[[], None] | None = None) -> None:
         if maxsize < 1:
             raise ValueError(f"AsyncQueueSubscriber: maxsize must be >= 1, got {maxsize}")
-        self._loop = loop
-        self._queue: deque[FrameResult] = deque()
-        self._maxsize = maxsize
-        self._lock = threading.Lock()
-        self._event = asyncio.Event()
+        self._queue: AsyncDropQueue[FrameResult] = AsyncDropQueue(loop, maxsize, on_drop=on_drop)
         self._accept = accept
-        self._on_drop = on_drop  # called (on the offering thread) for every dropped result
-        self.offered = 0
-        self.dropped = 0
-        self.closed = False
+
+    @property
+    def offered(self) -> int:
+        return self._queue.offered
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.dropped
+
+    @property
+    def closed(self) -> bool:
+        return self._queue.closed
 
     def offer(self, result: FrameResult) -> None:
-        if self.closed or (self._accept is not None and not self._accept(result)):
+        if self._queue.closed or (self._accept is not None and not self._accept(result)):
             return
-        with self._lock:
-            self.offered += 1
-            if len(self._queue) >= self._maxsize:
-                self._queue.popleft()
-                self.dropped += 1
-                dropped = True
-            else:
-                dropped = False
-            self._queue.append(result)
-        if dropped and self._on_drop is not None:
-            self._on_drop()
-        try:
-            self._loop.call_soon_threadsafe(self._event.set)
-        except RuntimeError:  # the loop is closed: the consumer is gone
-            self.closed = True
+        self._queue.put(result)
 
     async def get(self) -> FrameResult | None:
         """The oldest waiting result; None once ``close()`` was called and nothing is left."""
-        while True:
-            with self._lock:
-                if self._queue:
-                    return self._queue.popleft()
-            if self.closed:
-                return None
-            # Cleared in the same synchronous step as the empty check: a set() scheduled by
-            # offer() meanwhile runs only after we await, so no wake-up is lost.
-            self._event.clear()
-            await self._event.wait()
+        return await self._queue.get_async()
 
     def pending(self) -> int:
-        with self._lock:
-            return len(self._queue)
+        return len(self._queue)
 
     def close(self) -> None:
         """Stop accepting results and wake a waiting ``get()`` (which then returns None). Any thread."""
-        self.closed = True
-        try:
-            self._loop.call_soon_threadsafe(self._event.set)
-        except RuntimeError:  # the loop is closed
-            pass
+        self._queue.close()

@@ -1,24 +1,24 @@
-"""Offline commands that run the live pipeline: `movin infer`, `movin evaluate`, `movin bench`.
+"""`movin infer`: the live tracker offline, on a session file or a recording; writes BVH.
 
-They sit in the command layer (server) because they tie everything together: the simulator
-(evaluate, bench), the calibration, the model and the same `server.pipeline.Pipeline` that the
-live server runs, frame by frame and causally, so offline results are the live results.
+It runs the same `tracker.LiveTracker` as a live session (segmentation, model, smoothing, IK and the
+rule for losing and finding the person), frame by frame and causally, so its poses are the live
+poses (tests/test_infer_live.py holds them to a live session's, frame for frame). It sits in the
+server package because it reads the server's recordings (`server.recorder`); `movin evaluate` and
+`movin bench` are in `evaluation`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
+from model.pose import PoseFrame, local_translations, stack_poses
+from sim.session_file import SessionFile
+from tracker import LOST_AFTER, FrameResult, LiveTracker, build_tracker
 
 # ---- inputs ---------------------------------------------------------------------------------
 
@@ -30,7 +30,7 @@ class FrameSource:
     frames: list[np.ndarray]
     timestamps: np.ndarray
     empty_frames: int  # leading frames of the empty room (0 for recordings)
-    session: dict | None  # the session file's arrays, when it is one
+    session: SessionFile | None  # the session file, when it is one
     calibration: object | None = None  # the recording's own calibration, when it holds one
 
 
@@ -39,14 +39,8 @@ def load_source(path: str | Path) -> FrameSource:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such session or recording")
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as d:
-            session = {k: d[k] for k in d.files}
-        for key in ("points", "frame_offsets", "timestamps", "empty_frames"):
-            if key not in session:
-                raise ValueError(f"{path}: not a session file (no {key!r})")
-        off = session["frame_offsets"]
-        frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-        return FrameSource(frames, session["timestamps"], int(session["empty_frames"]), session)
+        session = SessionFile.load(path)
+        return FrameSource(session.frames(), session.timestamps, session.empty_frames, session)
     if path.suffix == ".mcap":
         from server.recorder import iter_recording_frames, read_recording
 
@@ -64,7 +58,6 @@ def load_source(path: str | Path) -> FrameSource:
 
 def source_calibration(src: FrameSource, calibration_path: str | Path | None):
     from calibration.store import Calibration
-    from model.sensor import SensorSpec
 
     if calibration_path:
         return Calibration.load(calibration_path)
@@ -72,43 +65,28 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         return src.calibration
     if src.empty_frames <= 0:
         raise ValueError("the input has no empty-room frames to calibrate from: pass --calibration FILE")
-    has_spec = src.session is not None and "sensor" in src.session
-    spec = SensorSpec.from_json(str(src.session["sensor"])) if has_spec else None
+    spec = src.session.sensor if src.session is not None else None
     from calibration.store import calibrate_empty_room
 
     return calibrate_empty_room(src.frames[: src.empty_frames], spec)
 
 
-# ---- the pipeline, frame by frame --------------------------------------------------------
+# ---- the tracker, frame by frame ------------------------------------------------------------
 
 
-def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0):
-    """[(frame index, PoseFrame | None, latency_ms)] for frames[start:], causally.
+def infer(src: FrameSource, calibration, tracker: LiveTracker) -> list[FrameResult]:
+    """The tracker's result for every frame after the empty room, causally, as live."""
+    tracker.set_calibration(calibration)
+    start = src.empty_frames
+    return list(tracker.run(src.frames[start:], src.timestamps[start:]))
 
-    ``rate_hz`` > 0 paces the frames as a sensor does (frame k starts at k / rate_hz, the machine
-    idle in between); 0 runs them back to back.
+
+def poses_to_motion(poses: list[PoseFrame | None], fps: float = 20.0):
+    """Poses from the first frame with a person on; gaps hold the last pose. -> model.bvh.Motion
+
+    ``joint_Root`` stays at the origin and ``Hips`` carries the world position (``model.pose``'s
+    "origin" form, as the Bandai files hold it); one skeleton, the median of the predicted bones.
     """
-    from server.pipeline import Pipeline
-
-    pipe = Pipeline(estimator, ik, smoother=smoother)
-    pipe.set_calibration(calibration)
-    out = []
-    t_start = time.perf_counter()
-    for k, i in enumerate(range(start, len(frames))):
-        if rate_hz > 0:
-            wait = t_start + k / rate_hz - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-        t0 = time.perf_counter()
-        res = pipe.process(frames[i])
-        lat = dict(res.latency_ms)
-        lat["total"] = (time.perf_counter() - t0) * 1e3
-        out.append((i, res.pose, lat))
-    return out
-
-
-def poses_to_motion(poses: list, fps: float = 20.0):
-    """Poses from the first frame with a person on; gaps hold the last pose. -> model.bvh.Motion"""
     from model.bvh import Motion
     from model.skeleton import bandai_skeleton
 
@@ -119,13 +97,11 @@ def poses_to_motion(poses: list, fps: float = 20.0):
     for p in poses[first:]:
         last = p if p is not None else last
         kept.append(last)
-    offsets = np.median(np.stack([p.offsets for p in kept]), axis=0)
+    arrays = stack_poses(kept)
+    offsets = np.median(arrays["offsets"], axis=0)
     sk = bandai_skeleton().with_offsets(offsets)
-    l_rot = np.stack([p.rotations for p in kept])
-    l_trans = np.broadcast_to(offsets, l_rot.shape[:2] + (3,)).copy()
-    l_trans[:, 0] = 0.0
-    l_trans[:, 1] = np.stack([p.root_position for p in kept])
-    return Motion(sk, l_rot, l_trans, 1.0 / fps), first
+    l_trans = local_translations(arrays["root_position"], arrays["rotations"], offsets, root="origin")
+    return Motion(sk, arrays["rotations"], l_trans, 1.0 / fps), first
 
 
 def cmd_infer(argv: list[str]) -> int:
@@ -139,253 +115,28 @@ def cmd_infer(argv: list[str]) -> int:
     ap.add_argument("--no-ik", action="store_true", help="skip the foot-contact IK")
     ap.add_argument("--no-smoothing", action="store_true", help="skip the One Euro pose filter")
     ap.add_argument("--z", choices=("mean", "sample"), default="mean")
+    ap.add_argument("--lost-after", type=int, default=LOST_AFTER,
+                    help="frames without a person before it counts as lost, as the server's lost_after")
     ap.add_argument("--json", help="also write the per-frame poses as JSON here")
     args = ap.parse_args(argv)
     from model.bvh import write_bvh
-    from model.ik import FootContactIK
     from model.runtime import PoseEstimator
-    from model.smoothing import PoseSmoother
 
     src = load_source(args.input)
     calibration = source_calibration(src, args.calibration)
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
-    ik = None if args.no_ik else FootContactIK(est.skeleton)
-    smoother = None if args.no_smoothing else PoseSmoother(est.skeleton)
-    results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother)
-    motion, first = poses_to_motion([p for _, p, _ in results])
+    tracker = build_tracker(est, ik=not args.no_ik, smoothing=not args.no_smoothing, lost_after=args.lost_after)
+    results = infer(src, calibration, tracker)
+    motion, first = poses_to_motion([r.pose for r in results])
     write_bvh(args.out, motion)
     if args.json:
         Path(args.json).write_text(json.dumps([
-            None if p is None else {"frame": i, "timestamp": float(src.timestamps[i]),
-                                    "root_position": p.root_position.tolist(), "rotations": p.rotations.tolist(),
-                                    "contacts": p.contacts.tolist()}
-            for i, p, _ in results
+            None if r.pose is None else {
+                "frame": src.empty_frames + k, "timestamp": r.timestamp, "state": r.state,
+                "root_position": r.pose.root_position.tolist(), "rotations": r.pose.rotations.tolist(),
+                "offsets": r.pose.offsets.tolist(), "contacts": r.pose.contacts.tolist(),
+                "positions": r.pose.positions.tolist()}
+            for k, r in enumerate(results)
         ]))
     print(f"infer: {motion.n_frames} frames from input frame {src.empty_frames + first} -> {args.out}")
-    return 0
-
-
-# ---- bench ------------------------------------------------------------------------------
-
-
-PERCENTILES = (("p50", 50), ("p90", 90), ("p99", 99))
-
-
-def cmd_bench(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="movin bench", description="Per-stage latency percentiles at batch 1, one core.")
-    ap.add_argument("--checkpoint")
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--distance", type=float, default=3.0)
-    ap.add_argument("--rate", type=float, default=20.0,
-                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only)")
-    ap.add_argument("--json", help="write the JSON here too")
-    args = ap.parse_args(argv)
-    import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
-
-    torch.set_num_threads(1)
-    from calibration.store import calibrate_empty_room
-    from model.bvh import read_bvh
-    from model.ik import FootContactIK
-    from model.runtime import PoseEstimator
-    from model.smoothing import PoseSmoother
-    from sim.assets import demo_clip_path
-    from sim.session import simulate_session
-
-    motion = read_bvh(demo_clip_path(), fps=20)
-    session = simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance)
-    off = session["frame_offsets"]
-    frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-    calibration = calibrate_empty_room(frames[:10])
-    est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
-    ik = FootContactIK(est.skeleton)
-    clip = frames[10:]
-    reps = [clip[i % len(clip)] for i in range(args.frames + 20)]
-    name = {"segment": "calibration_apply", "model": "model", "smooth": "smoothing", "ik": "ik", "total": "whole_frame"}
-
-    def timed(rate_hz: float) -> tuple[int, int, dict]:
-        results = run_pipeline(reps, calibration, est, ik, smoother=PoseSmoother(est.skeleton),
-                               rate_hz=rate_hz)[20:]  # skip warm-up
-        stages: dict[str, list[float]] = {}
-        for _, pose, lat in results:
-            if pose is None:
-                continue
-            for k, v in lat.items():
-                stages.setdefault(k, []).append(v)
-        return len(results), len(stages.get("total", [])), {
-            name.get(k, k): {p: round(float(np.percentile(v, q)), 3) for p, q in PERCENTILES}
-            | {"mean": round(float(np.mean(v)), 3)}
-            for k, v in stages.items()
-        }
-
-    n, n_person, stages = timed(0.0)
-    report = {
-        "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-                    "model_backend": est.backend},
-        "frames": n,
-        "frames_with_person": n_person,
-        "stages_ms": stages,
-    }
-    if args.rate > 0:
-        print(f"bench: {n} frames back to back done; now {args.frames + 20} paced at {args.rate:g} Hz "
-              f"({(args.frames + 20) / args.rate:.0f} s)", file=sys.stderr)
-        _, _, paced = timed(args.rate)
-        report["paced"] = {"rate_hz": args.rate, "stages_ms": paced}
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text)
-    return 0
-
-
-# ---- evaluate ---------------------------------------------------------------------------
-
-
-def _test_clips(motion_dir: Path) -> list[Path]:
-    from model.dataset import find_clips
-
-    return find_clips(motion_dir, REPO / "data")["test"]
-
-
-def _estimate_live(pipe, segs: list) -> list:
-    """Poses of the segmented frames as a live session makes them: coasting through a short
-    dropout of the person, lost and reset at `Settings.lost_after` misses (`server.pipeline.Dropout`,
-    the session's own rule)."""
-    from server.pipeline import Dropout
-    from server.settings import Settings
-
-    dropout, tracking, poses = Dropout(Settings().lost_after), True, []
-    for seg in segs:
-        poses.append(pipe.estimate(seg, coast=tracking))
-        if dropout.update(seg.found, tracking=tracking):
-            tracking = False
-            pipe.reset()
-        elif seg.found:
-            tracking = True
-    return poses
-
-
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0) -> dict:
-    """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}."""
-    from calibration.segment import Segmenter
-    from calibration.store import calibrate_empty_room
-    from model.bvh import read_bvh
-    from model.ik import FootContactIK
-    from model.kinematics import forward_kinematics
-    from model.rotations import quat_from_matrix, quat_mul
-    from model.skeleton import bandai_skeleton
-    from model.smoothing import PoseSmoother
-    from server.pipeline import Pipeline
-    from sim.session import simulate_session
-
-    motion = read_bvh(clip, fps=20)
-    if max_frames:
-        motion = motion.slice(0, max_frames)
-    session = simulate_session(motion, seed=seed, empty_frames=10, body="original")
-    off = session["frame_offsets"]
-    frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-    n_empty = int(session["empty_frames"])
-    calibration = calibrate_empty_room(frames[:n_empty])
-    T_clip_cal = session["T_world_sensor"] @ np.linalg.inv(calibration.T_world_sensor)
-    R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
-    q_R = quat_from_matrix(R)
-    gt = {
-        "positions": session["gt_joint_positions"][n_empty:],
-        "rotations": session["gt_rotations"][n_empty:],
-        "root": session["gt_root_positions"][n_empty:],
-        "contacts": session["gt_contacts"][n_empty:],
-    }
-    out = {}
-    sk = bandai_skeleton()
-    # Segmentation does not depend on the estimator: run it once and give every row the same
-    # segmented frames, through the live Pipeline's estimate stage (model, smoothing, IK).
-    segmenter = Segmenter(calibration)
-    segs = [segmenter.apply(f) for f in frames[n_empty:]]
-    for row, (est, use_ik, *smoothing) in estimators.items():
-        ik = FootContactIK(sk) if use_ik else None
-        smoother = PoseSmoother(sk, smoothing[0]) if smoothing and smoothing[0] is not None else None
-        pipe = Pipeline(est, ik, smoother=smoother)  # a new pipeline resets the estimator first
-        poses = _estimate_live(pipe, segs)
-        F = len(poses)
-        pos = np.full((F, sk.n_joints, 3), np.nan)
-        rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
-        root = np.full((F, 3), np.nan)
-        contacts = np.zeros((F, 2))
-        last = None
-        for k, p in enumerate(poses):
-            last = p if p is not None else last
-            if last is None:
-                continue
-            rots = last.rotations.copy()
-            rots[1] = quat_mul(q_R, rots[1])  # calibrated world -> clip world
-            root_w = R @ last.root_position + t
-            l_trans = last.offsets.copy()
-            l_trans[0] = 0.0
-            l_trans[1] = root_w
-            pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
-            rot[k], root[k], contacts[k] = rots, root_w, last.contacts
-        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts}
-    return {"pred": out, "gt": gt}
-
-
-def cmd_evaluate(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
-    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: the test split of the shared data)")
-    ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
-    ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
-    ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
-                    help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
-    ap.add_argument("--no-baseline", action="store_true")
-    ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
-    ap.add_argument("--max-clips", type=int, default=0)
-    ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
-    ap.add_argument("--seed", type=int, default=2024)
-    ap.add_argument("--json", help="write the metrics as JSON here")
-    ap.add_argument("--plot", help="per-joint error plot (PNG)")
-    args = ap.parse_args(argv)
-    from model.metrics import MetricAccumulator, format_table, plot_per_joint
-    from model.runtime import PoseEstimator
-
-    clips = [Path(p) for p in args.bvh] if args.bvh else _test_clips(args.motion)
-    if args.max_clips:
-        clips = clips[: args.max_clips]
-    if not clips:
-        print("evaluate: no clips", file=sys.stderr)
-        return 2
-    from model.smoothing import SmoothingConfig
-
-    smooth = None if args.no_smoothing else SmoothingConfig()
-    main = PoseEstimator.from_checkpoint(args.checkpoint)
-    estimators = {"MOVIN (ours)": (main, True, smooth), "MOVIN (ours), no IK": (main, False, smooth)}
-    if smooth is not None:
-        estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
-    for item in args.ablation:
-        name, _, ck = item.partition("=")
-        estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
-    if not args.no_baseline:
-        from model.baseline import PointFitBaseline
-
-        estimators["non-learned baseline"] = (PointFitBaseline(), False, smooth)
-    from tqdm import tqdm
-
-    accs = {row: MetricAccumulator() for row in estimators}
-    missing = dict.fromkeys(estimators, 0)
-    total = 0
-    for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames)
-        total += len(res["gt"]["root"])
-        for row, pred in res["pred"].items():
-            # Frames before the first detection have no pose: they are counted, not scored.
-            valid = np.isfinite(pred["root"]).all(axis=1)
-            missing[row] += int((~valid).sum())
-            accs[row].add(pred, {**res["gt"], "valid": valid})
-    rows = {row: acc.result() | {"frames_without_pose": missing[row], "frames_total": total}
-            for row, acc in accs.items()}
-    print(format_table(rows))
-    for row in rows:
-        print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
-    if args.json:
-        doc = {"clips": [c.name for c in clips], "rows": rows}
-        Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
-    if args.plot:
-        plot_per_joint(rows, args.plot)
     return 0

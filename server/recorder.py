@@ -7,15 +7,19 @@ File layout (MCAP, JSON-schema encoding, zstd chunks; opens directly in Foxglove
   segmented, stride 13), ``frame_id`` = the sensor's name;
 - ``/movin/{sensor}/pose``, ``movin.Pose``, one per frame with a pose: seq, the ingest timestamp,
   root position, local rotations (xyzw), offsets, contacts, world joint positions, latency, state;
-- ``/tf``, ``foxglove.FrameTransform``, when the sensor's pose changes: ``world`` -> sensor;
-- ``/movin/{sensor}/calibration``, ``movin.Calibration``, at the start and whenever the session's
-  calibration changes: the whole document, background included, so a take can be re-solved offline;
+- ``/tf``, ``foxglove.FrameTransform``, when the sensor's pose changes: ``world`` -> sensor, the
+  calibration's ``T_world_sensor``;
+- ``/movin/{sensor}/calibration``, ``movin.Calibration``, at the start and whenever the calibration
+  changes: the whole document, background included, so a take can be re-solved offline. Each frame
+  is stamped with the calibration it was processed with (``FrameResult.calibration``, set by the
+  tracker), never with the one in force when the writer gets to it;
 
 plus a ``movin.recording`` metadata record (format version, sensor, start time, the skeleton
 message of the pose stream). Message log times are the ingest timestamps in nanoseconds (the
 pose keeps the float seconds too, as ``sensor_timestamp``).
 
-Crash safety: ``Recorder.offer`` only queues (pipeline thread); a writer thread encodes and writes,
+Crash safety: ``Recorder.offer`` only queues (pipeline thread, ``server.queues.DropQueue``); a
+writer thread encodes and writes,
 and closes the current chunk and flushes the file at least every ``flush_interval`` seconds (0.5 s).
 A process killed mid-recording leaves a file whose complete chunks hold every frame up to the last
 flush; ``read_recording`` reads such a file (it stops at the torn tail and says so), and
@@ -32,8 +36,7 @@ import math
 import os
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,8 +47,11 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from model.pose import PoseFrame
+from server.queues import DropQueue
+
 if TYPE_CHECKING:
-    from server.hub import FrameResult
+    from tracker import FrameResult
 
 log = logging.getLogger(__name__)
 
@@ -128,41 +134,6 @@ def _f(a: np.ndarray) -> list:
     return np.asarray(a, dtype=np.float64).tolist()
 
 
-def rigid_transform(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares rigid T (4, 4) with dst ~ R src + t (Kabsch), and the RMS residual in metres.
-
-    src, dst: (N, 3), N >= 3 non-collinear. Used to recover T_world_sensor from a frame's
-    sensor-frame and world-frame points, which the pipeline relates by exactly that transform.
-    """
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise ValueError(f"rigid_transform: need two (N >= 3, 3) arrays, got {src.shape} and {dst.shape}")
-    cs, cd = src.mean(0), dst.mean(0)
-    h = (src - cs).T @ (dst - cd)  # (3, 3)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    T = np.eye(4)
-    T[:3, :3] = r
-    T[:3, 3] = cd - r @ cs
-    residual = float(np.sqrt(np.mean(np.sum((src @ r.T + T[:3, 3] - dst) ** 2, axis=1))))
-    return T, residual
-
-
-def sensor_transform(s_points: np.ndarray, w_points: np.ndarray | None, *, samples: int = 64) -> np.ndarray | None:
-    """T_world_sensor (4, 4) implied by a frame's points, or None (no world points / degenerate)."""
-    if w_points is None or len(s_points) < 3 or len(w_points) != len(s_points):
-        return None
-    idx = np.linspace(0, len(s_points) - 1, min(samples, len(s_points))).astype(np.int64)
-    s, w = s_points[idx], w_points[idx]
-    ok = np.all(np.isfinite(s), axis=1) & np.all(np.isfinite(w), axis=1)
-    if ok.sum() < 3 or np.linalg.matrix_rank(s[ok] - s[ok].mean(0), tol=1e-6) < 2:
-        return None
-    T, residual = rigid_transform(s[ok], w[ok])
-    return T if residual < 1e-3 else None
-
-
 def quat_from_rotation_matrix(r: np.ndarray) -> np.ndarray:
     """(3, 3) -> (4,) xyzw."""
     from model.rotations import quat_from_matrix
@@ -235,10 +206,7 @@ class Recorder:
     """
 
     def __init__(self, path: str | os.PathLike[str], sensor: str, *, skeleton: dict[str, Any] | None = None,
-                 calibration: Callable[[], Any] | None = None, flush_interval: float = 0.5,
-                 max_queue: int = 200, extra: dict[str, str] | None = None) -> None:
-        """``calibration``: returns the session's current calibration (an object with
-        ``to_dict()``, or None); checked before each frame, written when it changes."""
+                 flush_interval: float = 0.5, max_queue: int = 200, extra: dict[str, str] | None = None) -> None:
         if not flush_interval > 0:
             raise ValueError(f"Recorder: flush_interval must be > 0 s, got {flush_interval!r}")
         self.path = Path(path)
@@ -246,13 +214,9 @@ class Recorder:
         self.flush_interval = float(flush_interval)
         self.stats = RecorderStats()
         self.started = time.time()
-        self._queue: deque[FrameResult] = deque()
-        self._max_queue = max_queue
-        self._cond = threading.Condition()
-        self._stopping = False
+        self._queue: DropQueue[FrameResult] = DropQueue(max_queue, on_drop=self._dropped)
         self._error: BaseException | None = None
         self._last_T: np.ndarray | None = None
-        self._calibration = calibration
         self._last_calibration: Any = _UNSET
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "xb")  # never overwrite an existing recording
@@ -283,29 +247,18 @@ class Recorder:
 
     # pipeline thread
     def offer(self, result: FrameResult) -> None:
-        if result.sensor != self.sensor:
-            return
-        with self._cond:
-            if self._stopping:
-                return
-            if len(self._queue) >= self._max_queue:
-                self._queue.popleft()
-                self.stats.dropped += 1
-            self._queue.append(result)
-            self._cond.notify()
+        if result.sensor == self.sensor:
+            self._queue.put(result)
 
-    @property
-    def active(self) -> bool:
-        return self._thread.is_alive() and not self._stopping
+    def _dropped(self) -> None:
+        self.stats.dropped += 1
 
     @property
     def error(self) -> BaseException | None:
         return self._error
 
     def stop(self, timeout: float = 10.0) -> RecorderStats:
-        with self._cond:
-            self._stopping = True
-            self._cond.notify()
+        self._queue.close()
         self._thread.join(timeout)
         if self._thread.is_alive():
             raise RuntimeError(f"recorder {self.path}: writer thread did not finish within {timeout} s")
@@ -316,13 +269,8 @@ class Recorder:
         dirty = False  # written since the last flush
         try:
             while True:
-                with self._cond:
-                    while not self._queue and not self._stopping:
-                        if not self._cond.wait(timeout=max(0.0, next_flush - time.monotonic())):
-                            break
-                    batch = list(self._queue)
-                    self._queue.clear()
-                    stopping = self._stopping
+                stopping = self._queue.closed  # read before the drain: what was queued before it is taken
+                batch = self._queue.drain(timeout=max(0.0, next_flush - time.monotonic()))
                 for result in batch:
                     self._write(result)
                 dirty = dirty or bool(batch)
@@ -337,8 +285,7 @@ class Recorder:
         except BaseException as e:  # noqa: BLE001 - disk full, etc.: keep what is on disk, say why
             self._error = e
             log.exception("recorder %s: writing failed; the file keeps what was flushed", self.path)
-            with self._cond:
-                self._stopping = True
+            self._queue.close()
             try:
                 self._file.close()
             except OSError:
@@ -354,14 +301,13 @@ class Recorder:
         s = self.stats
         s.first_timestamp = t if s.first_timestamp is None else s.first_timestamp
         s.last_timestamp = t
-        if self._calibration is not None:
-            cal = self._calibration()
-            if cal is not self._last_calibration:
-                self._last_calibration = cal
-                doc = None if cal is None else cal.to_dict(inline_background=True)
-                self._add("calibration", ns, {"timestamp": _stamp(t), "calibration": doc}, r.seq)
-        T = sensor_transform(r.s_points, r.w_points)
-        if T is not None and (self._last_T is None or not np.allclose(T, self._last_T, atol=1e-4)):
+        cal = r.calibration
+        if cal is not self._last_calibration:
+            self._last_calibration = cal
+            doc = None if cal is None else cal.to_dict(inline_background=True)
+            self._add("calibration", ns, {"timestamp": _stamp(t), "calibration": doc}, r.seq)
+        T = None if cal is None else np.asarray(cal.T_world_sensor, dtype=np.float64)
+        if T is not None and (self._last_T is None or not np.allclose(T, self._last_T, atol=1e-9)):
             self._last_T = T
             q = quat_from_rotation_matrix(T[:3, :3])
             tf = {"timestamp": _stamp(t), "parent_frame_id": "world", "child_frame_id": self.sensor,
@@ -399,17 +345,14 @@ class RecordedFrame:
     foreground: np.ndarray | None  # (N,) bool
 
 
-@dataclass(frozen=True)
-class RecordedPose:
-    seq: int
-    timestamp: float
-    state: str
-    root_position: np.ndarray  # (3,)
-    rotations: np.ndarray  # (J, 4) local xyzw
-    offsets: np.ndarray  # (J, 3)
-    contacts: np.ndarray  # (2,)
-    positions: np.ndarray  # (J, 3) world
-    latency_ms: dict[str, float]
+@dataclass
+class RecordedPose(PoseFrame):
+    """A recorded ``PoseFrame`` (world, metres) with its frame's seq, timestamp, state and latency."""
+
+    seq: int = 0
+    timestamp: float = 0.0
+    state: str = ""
+    latency_ms: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -493,9 +436,10 @@ def read_recording(path: str | os.PathLike[str], *, points: bool = True) -> Reco
         elif topic.endswith("/pose"):
             m = json.loads(record.data)
             rec.poses.append(RecordedPose(
-                int(m["seq"]), float(m["sensor_timestamp"]), str(m.get("state", "")),
                 np.asarray(m["root_position"]), np.asarray(m["rotations"]), np.asarray(m["offsets"]),
-                np.asarray(m["contacts"]), np.asarray(m["positions"]), dict(m.get("latency_ms", {}))))
+                np.asarray(m["contacts"]), np.asarray(m["positions"]), seq=int(m["seq"]),
+                timestamp=float(m["sensor_timestamp"]), state=str(m.get("state", "")),
+                latency_ms=dict(m.get("latency_ms", {}))))
         elif topic.endswith("/calibration"):
             rec.calibrations.append((record.log_time / 1e9, json.loads(record.data)["calibration"]))
         elif topic == TF_TOPIC:
@@ -584,11 +528,12 @@ def recording_motion(rec: Recording, *, fps: float = 20.0):
     Frame k is the pose at ``t0 + k / fps`` (t0 the first pose's timestamp), interpolated between
     the two recorded poses around it (slerp, lerp): dropped frames and moments without a person are
     bridged, and a 20 Hz stream maps one pose to one frame. The skeleton keeps one set of bone
-    offsets, the median of the predicted ones; the root and the pelvis keep their per-frame
-    translation, taken from the poses' world joint positions.
+    offsets, the median of the predicted ones; the root (on the floor under the pelvis, the wire
+    form of ``model.pose``) and the pelvis keep their per-frame translation.
     """
     from model.bvh import Motion
-    from model.rotations import quat_apply, quat_inv, quat_normalize, quat_slerp, quat_unroll
+    from model.pose import local_translations, stack_poses
+    from model.rotations import quat_normalize, quat_slerp, quat_unroll
     from model.skeleton import Skeleton, bandai_skeleton
 
     if not rec.poses:
@@ -600,20 +545,14 @@ def recording_motion(rec: Recording, *, fps: float = 20.0):
     parents = np.asarray(sk_msg.get("parents", default.parents))
     J = len(names)
     t = np.array([p.timestamp for p in poses])  # (P,)
-    rot = quat_unroll(np.stack([np.asarray(p.rotations, dtype=np.float64) for p in poses]), axis=0)  # (P, J, 4)
-    trans = np.stack([np.asarray(p.offsets, dtype=np.float64) for p in poses])  # (P, J, 3)
-    g_pos = np.stack([np.asarray(p.positions, dtype=np.float64) for p in poses])  # (P, J, 3) world
-    if rot.shape[1:] != (J, 4) or trans.shape[1:] != (J, 3) or g_pos.shape[1:] != (J, 3):
+    arrays = stack_poses(poses)
+    rot = quat_unroll(arrays["rotations"], axis=0)  # (P, J, 4)
+    if rot.shape[1:] != (J, 4) or arrays["offsets"].shape[1:] != (J, 3):
         raise RecordingError(f"recording {str(rec.path)!r}: poses have {rot.shape[1:]} rotations for {J} joints")
-    bones = np.median(trans, axis=0)  # (J, 3) one skeleton for the whole take
-    trans[:] = bones
-    # The global translation: joint 0 where the pose put it, and the pelvis (which carries the
-    # motion in the Bandai files) relative to it, both from the recorded world positions, so the
-    # export reproduces them whichever joint the estimator counts its root position on.
-    trans[:, 0] = g_pos[:, 0]
-    if "Hips" in names and parents[names.index("Hips")] == 0:
-        hips = names.index("Hips")
-        trans[:, hips] = quat_apply(quat_inv(rot[:, 0]), g_pos[:, hips] - g_pos[:, 0])
+    # joint 0 and the pelvis move per frame; every other bone is the take's median (one skeleton)
+    trans = local_translations(arrays["root_position"], rot, arrays["offsets"], root="floor")  # (P, J, 3)
+    trans[:, 2:] = np.median(arrays["offsets"], axis=0)[2:]
+    bones = np.median(arrays["offsets"], axis=0)  # (J, 3)
 
     n = int(np.floor((t[-1] - t[0]) * fps + 1e-6)) + 1
     grid = t[0] + np.arange(n) / fps  # (F,)

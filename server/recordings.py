@@ -9,7 +9,9 @@
 - ``GET /api/recordings/{id}.mcap`` the raw file (opens in Foxglove);
 - ``DELETE /api/recordings/{id}``.
 
-Writes (start, stop, delete) need the server token when one is set. Files live in
+Writes (start, stop, delete) need the server token when one is set. ``Recordings`` raises the
+domain errors of ``server.errors`` (and ``RecordingError`` for a file it cannot export); the app
+maps them to HTTP statuses. Files live in
 ``Settings.recordings_dir`` as ``{id}.mcap`` (see ``server.recorder`` for the layout); a BVH
 export is cached beside it as ``{id}.bvh``. Files a killed server left torn are repaired in the
 background at start-up, and are listed and exported meanwhile all the same.
@@ -24,13 +26,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException
+from fastapi import APIRouter, Depends, FastAPI
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import require_token
+from server.errors import Conflict, Failed, NotFound
 from server.recorder import (
     Recorder,
     RecordingError,
@@ -88,18 +91,17 @@ class Recordings:
     def start(self, sensor: str) -> dict[str, Any]:
         session = None if self.server is None else self.server.session(sensor)
         if self.server is not None and session is None:
-            raise HTTPException(404, f"sensor {sensor!r} is not connected")
+            raise NotFound(f"sensor {sensor!r} is not connected")
         try:
             skeleton = self.hub.skeleton_message()
         except RuntimeError:
             skeleton = None
         with self._lock:
             if sensor in self._active:
-                raise HTTPException(409, f"sensor {sensor!r} is already recording ({self._active[sensor][0]})")
+                raise Conflict(f"sensor {sensor!r} is already recording ({self._active[sensor][0]})")
             self.dir.mkdir(parents=True, exist_ok=True)
             rid = self._new_id(sensor)
-            calibration = (lambda: session.calibration) if session is not None else None
-            recorder = Recorder(self.dir / f"{rid}.mcap", sensor, skeleton=skeleton, calibration=calibration)
+            recorder = Recorder(self.dir / f"{rid}.mcap", sensor, skeleton=skeleton)
             handle = self.hub.subscribe(sensor, recorder)
             self._active[sensor] = (rid, recorder, handle)
         log.info("recording %s started", rid)
@@ -109,12 +111,12 @@ class Recordings:
         with self._lock:
             entry = self._active.pop(sensor, None)
         if entry is None:
-            raise HTTPException(409, f"sensor {sensor!r} is not recording")
+            raise Conflict(f"sensor {sensor!r} is not recording")
         rid, recorder, handle = entry
         self.hub.unsubscribe(handle)
         recorder.stop()
         if recorder.error is not None:
-            raise HTTPException(500, f"recording {rid} failed while writing: {recorder.error}")
+            raise Failed(f"recording {rid} failed while writing: {recorder.error}")
         log.info("recording %s stopped: %d frames, %d poses", rid, recorder.stats.frames, recorder.stats.poses)
         return self.info(rid)
 
@@ -123,7 +125,7 @@ class Recordings:
         for sensor in list(self._active):
             try:
                 self.stop(sensor)
-            except HTTPException:
+            except (Conflict, Failed):
                 pass
 
     # --- listing -----------------------------------------------------------------------------------
@@ -141,10 +143,10 @@ class Recordings:
 
     def path(self, rid: str) -> Path:
         if not _ID_RE.match(rid):
-            raise HTTPException(404, f"no recording {rid!r}")
+            raise NotFound(f"no recording {rid!r}")
         path = self.dir / f"{rid}.mcap"
         if not path.is_file():
-            raise HTTPException(404, f"no recording {rid!r}")
+            raise NotFound(f"no recording {rid!r}")
         return path
 
     def _active_by_id(self, rid: str) -> Recorder | None:
@@ -190,7 +192,7 @@ class Recordings:
             if _ID_RE.match(p.stem):
                 try:
                     out.append(self.info(p.stem))
-                except HTTPException:  # deleted meanwhile
+                except NotFound:  # deleted meanwhile
                     continue
         return out
 
@@ -203,14 +205,11 @@ class Recordings:
         if not active and out.is_file() and out.stat().st_mtime >= path.stat().st_mtime:
             return out
         target = path.with_name(f".{rid}.partial.bvh") if active else out
-        try:
-            return export_bvh(path, target)
-        except RecordingError as e:
-            raise HTTPException(422, str(e)) from None
+        return export_bvh(path, target)
 
     def delete(self, rid: str) -> None:
         if self._active_by_id(rid) is not None:
-            raise HTTPException(409, f"recording {rid!r} is running; stop it first")
+            raise Conflict(f"recording {rid!r} is running; stop it first")
         path = self.path(rid)
         for p in (path, path.with_suffix(".bvh")):
             p.unlink(missing_ok=True)

@@ -9,13 +9,16 @@ States (``SessionState``)::
 ``calibrating`` returns to where it came from when a capture fails. Any other move raises
 ``InvalidTransition`` naming the session and both states.
 
-Frames come in from the event loop (``submit``) or a source thread; the worker thread runs the
-pipeline (``server.pipeline.Pipeline``) off the event loop and publishes each ``FrameResult`` to the
-hub. When the pipeline falls behind, ``submit`` drops the oldest waiting frame and counts it.
+Frames come in from the event loop (``submit``) or a source thread; the worker thread steps the
+sensor's ``tracker.LiveTracker`` off the event loop and publishes each ``FrameResult`` to the hub.
+When the tracker falls behind, ``submit`` drops the oldest waiting frame and counts it
+(``server.queues.DropQueue``). ``tracking`` and ``lost`` follow the tracker's lost/found rule; the
+session adds only the thread, the queue, the calibration captures and the outputs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -27,9 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from server.hub import FrameResult, Hub
+from calibration.calibrator import Calibrator
+from calibration.store import Calibration
+from server.hub import Hub
 from server.metrics import Metrics, labels
-from server.pipeline import Dropout
+from server.queues import DropQueue
+from tracker import LiveTracker
 
 log = logging.getLogger(__name__)
 
@@ -126,39 +132,43 @@ class CaptureJob:
 class Session:
     """The live state of one sensor. Thread-safe; ``submit`` never blocks."""
 
-    def __init__(self, sensor: str, *, hub: Hub, metrics: Metrics, pipeline: Any,
-                 calibrator: Any, queue_size: int = 2, recent_frames: int = 50,
-                 lost_after: int = 3, capture_timeout_s: float = 10.0, calibration: Any = None) -> None:
+    def __init__(self, sensor: str, *, hub: Hub, metrics: Metrics, tracker: LiveTracker,
+                 calibrator: Calibrator, queue_size: int = 2, recent_frames: int = 50,
+                 capture_timeout_s: float = 10.0, calibration: Calibration | None = None) -> None:
         self.sensor = sensor
         self.hub = hub
         self.metrics = metrics
-        self.pipeline = pipeline  # server.pipeline.Pipeline (or a test double with the same methods)
-        self.calibrator = calibrator  # server.pipeline.Calibrator: fits and persists calibrations
+        self.tracker = tracker
+        self.tracker.sensor = sensor
+        self.calibrator = calibrator  # fits and persists calibrations
         self.machine = StateMachine(sensor)
-        self._queue: deque[IngestFrame] = deque()
-        self._queue_size = queue_size
-        self._cond = threading.Condition()
+        self._lab = labels(sensor=sensor)
+        drop_lab = labels(sensor=sensor, reason="queue")
+        self._queue: DropQueue[IngestFrame] = DropQueue(
+            queue_size, on_drop=lambda: self.metrics.inc("movin_frames_dropped_total", drop_lab))
+        self._lock = threading.RLock()  # the capture job and the ingest counter
         self._recent: deque[np.ndarray] = deque(maxlen=recent_frames)
         self._capture_timeout_s = capture_timeout_s
-        self._dropout = Dropout(lost_after)
         self._seq = 0
         self._job: CaptureJob | None = None
         self._last_job: CaptureJob | None = None
-        self._stop = False
         self._thread: threading.Thread | None = None
-        self._lab = labels(sensor=sensor)
         self.source: str | None = None  # "websocket", "sim:...", ...: who feeds frames
         self.ingest_owner: object | None = None
         self.frames_in = 0
-        self.frames_dropped = 0  # queue drops (inference behind)
         self.frames_rejected = 0  # refused at ingest: malformed or over the rate limit
         self.frames_processed = 0
         self.poses = 0
         self.last_frame_at: float | None = None
         self._rate_window: deque[float] = deque(maxlen=40)
         if calibration is not None:
-            self.pipeline.set_calibration(calibration)
+            self.tracker.set_calibration(calibration)
             self.machine.to(SessionState.TRACKING)
+
+    @property
+    def frames_dropped(self) -> int:
+        """Frames dropped from the queue because the tracker was behind."""
+        return self._queue.dropped
 
     # --- life cycle ----------------------------------------------------------------------------
 
@@ -168,9 +178,7 @@ class Session:
             self._thread.start()
 
     def stop(self, timeout: float = 2.0) -> None:
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
+        self._queue.close()
         job = self._job
         if job is not None:
             self._finish_job(job, "cancelled", "server shutting down")
@@ -182,32 +190,26 @@ class Session:
         return self.machine.state
 
     @property
-    def calibration(self) -> Any:
-        return self.pipeline.calibration
+    def calibration(self) -> Calibration | None:
+        return self.tracker.calibration
 
     # --- ingest ----------------------------------------------------------------------------------
 
     def submit(self, timestamp: float, s_points: np.ndarray, received: float | None = None) -> int:
-        """Queue one frame for the pipeline; returns its seq. Drops the oldest waiting frame if full."""
+        """Queue one frame for the tracker; returns its seq. Drops the oldest waiting frame if full."""
         received = time.perf_counter() if received is None else received
-        with self._cond:
+        with self._lock:
             seq = self._seq
             self._seq += 1
-            if len(self._queue) >= self._queue_size:
-                self._queue.popleft()
-                self.frames_dropped += 1
-                self.metrics.inc("movin_frames_dropped_total", labels(sensor=self.sensor, reason="queue"))
-            self._queue.append(IngestFrame(seq, timestamp, s_points, received))
             self.frames_in += 1
             self.last_frame_at = time.time()
             self._rate_window.append(received)
-            self._cond.notify()
+        self._queue.put(IngestFrame(seq, timestamp, s_points, received))
         self.metrics.inc("movin_frames_in_total", self._lab)
         return seq
 
     def queue_depth(self) -> int:
-        with self._cond:
-            return len(self._queue)
+        return len(self._queue)
 
     def fps(self) -> float:
         """Ingest rate over the last frames (0 when silent for more than a second)."""
@@ -222,12 +224,11 @@ class Session:
 
     # --- calibration -----------------------------------------------------------------------------
 
-    def set_calibration(self, calibration: Any) -> None:
+    def set_calibration(self, calibration: Calibration | None) -> None:
         """Use ``calibration`` (already validated and saved), or forget it (``None``)."""
         if self._job is not None and self._job.status in ("capturing", "fitting"):
             raise SessionBusy(f"session {self.sensor!r}: a calibration capture ({self._job.id}) is running")
-        self.pipeline.set_calibration(calibration)
-        self._dropout.clear()
+        self.tracker.set_calibration(calibration)
         state = self.machine.state
         if calibration is None:
             if state != SessionState.UNCALIBRATED:
@@ -242,10 +243,10 @@ class Session:
             raise ValueError(f"start_capture: frames must be >= 1, got {frames}")
         if not (ground or background):
             raise ValueError("start_capture: nothing to fit (ground and background both False)")
-        if not ground and self.pipeline.calibration is None:
+        if not ground and self.tracker.calibration is None:
             raise SessionBusy(f"session {self.sensor!r}: background capture needs a ground "
                               "calibration first (POST .../calibration/ground)")
-        with self._cond:
+        with self._lock:
             if self._job is not None:
                 raise SessionBusy(f"session {self.sensor!r}: capture {self._job.id} is already "
                                   f"{self._job.status}")
@@ -267,23 +268,22 @@ class Session:
 
     def _fit_job(self, job: CaptureJob) -> None:
         try:
-            calibration = self.calibrator.fit(self.sensor, job.captured, base=self.pipeline.calibration,
+            calibration = self.calibrator.fit(self.sensor, job.captured, base=self.tracker.calibration,
                                               ground=job.ground, background=job.background, **job.params)
         except Exception as e:  # noqa: BLE001 - reported in the job, never kills the session
             log.warning("session %s: capture %s failed: %s", self.sensor, job.id, e)
             self._finish_job(job, "failed", str(e))
             return
-        self.pipeline.set_calibration(calibration)
-        self._dropout.clear()
+        self.tracker.set_calibration(calibration)
         self._finish_job(job, "done", None)
 
     def _finish_job(self, job: CaptureJob, status: str, error: str | None) -> None:
-        with self._cond:
+        with self._lock:
             if self._job is not job:
                 return
             self._job = None
             job.status, job.error, job.finished = status, error, time.time()
-            back = SessionState.TRACKING if self.pipeline.calibration is not None else SessionState.UNCALIBRATED
+            back = SessionState.TRACKING if self.tracker.calibration is not None else SessionState.UNCALIBRATED
             if self.machine.state == SessionState.CALIBRATING:
                 self.machine.to(back)
         job.captured = []  # the frames are fitted: free them
@@ -291,28 +291,21 @@ class Session:
 
     # --- worker ----------------------------------------------------------------------------------
 
-    def _next(self) -> IngestFrame | None:
-        with self._cond:
-            while not self._queue and not self._stop:
-                if not self._cond.wait(0.5):
-                    self._check_capture_timeout()
-            if self._stop:
-                return None
-            return self._queue.popleft()
-
     def _check_capture_timeout(self) -> None:
         job = self._job
         if job is not None and job.status == "capturing" and \
                 time.monotonic() - job.last_frame > self._capture_timeout_s:
-            # Called with self._cond held: it is an RLock, so _finish_job can take it again.
             self._finish_job(job, "failed", f"no frames from sensor {self.sensor!r} for "
                              f"{self._capture_timeout_s:g} s ({len(job.captured)} of {job.frames} captured)")
 
     def _run(self) -> None:
         while True:
-            frame = self._next()
+            frame = self._queue.get(timeout=0.5)
             if frame is None:
-                return
+                if self._queue.closed:
+                    return
+                self._check_capture_timeout()
+                continue
             try:
                 self._process(frame)
             except Exception:  # noqa: BLE001 - one bad frame must not end the session
@@ -325,11 +318,10 @@ class Session:
         job = self._job
         if job is not None and job.status == "capturing":
             self._feed_job(job, frame.s_points)
-        state = self.machine.state
-        track = state in (SessionState.TRACKING, SessionState.LOST)
-        out = self.pipeline.process(frame.s_points, estimate=track, coast=state == SessionState.TRACKING)
+        track = self.machine.state in (SessionState.TRACKING, SessionState.LOST)
+        out = self.tracker.step(frame.s_points, frame.timestamp, estimate=track)
         if track:
-            self._update_tracking(out.found)
+            self._follow_tracker()
         latency = {"queue": (start - frame.received) * 1e3, **out.latency_ms}
         for arr in (frame.s_points, out.w_points, out.foreground):
             if arr is not None:
@@ -339,35 +331,29 @@ class Session:
             self.poses += 1
             self.metrics.inc("movin_poses_total", self._lab)
         latency["total"] = (time.perf_counter() - frame.received) * 1e3
-        result = FrameResult(
-            sensor=self.sensor, seq=frame.seq, timestamp=frame.timestamp, s_points=frame.s_points,
-            w_points=out.w_points, foreground=out.foreground, pose=out.pose, latency_ms=latency,
-            state=self.machine.state.value, received=frame.received,
-        )
+        result = dataclasses.replace(out, sensor=self.sensor, seq=frame.seq, latency_ms=latency,
+                                     state=self.machine.state.value, received=frame.received)
         self.metrics.inc("movin_frames_processed_total", self._lab)
         for stage, ms in latency.items():
             self.metrics.observe("movin_stage_latency_seconds", labels(sensor=self.sensor, stage=stage), ms / 1e3)
         self.hub.publish(result)
 
-    def _update_tracking(self, found: bool) -> None:
+    def _follow_tracker(self) -> None:
+        """``tracking`` <-> ``lost`` as the tracker's lost/found rule decided on this frame."""
         try:
-            self._track_transition(found)
+            state = self.machine.state
+            if self.tracker.lost and state == SessionState.TRACKING:
+                self.machine.to(SessionState.LOST, expect=SessionState.TRACKING)
+            elif not self.tracker.lost and state == SessionState.LOST:
+                self.machine.to(SessionState.TRACKING, expect=SessionState.LOST)
         except InvalidTransition:
             pass  # a calibration change on another thread moved the state meanwhile: it wins
-
-    def _track_transition(self, found: bool) -> None:
-        state = self.machine.state
-        if self._dropout.update(found, tracking=state == SessionState.TRACKING):
-            self.machine.to(SessionState.LOST, expect=SessionState.TRACKING)
-            self.pipeline.reset()  # the next person starts from a fresh pose history
-        elif found and state == SessionState.LOST:
-            self.machine.to(SessionState.TRACKING, expect=SessionState.LOST)
 
     def describe(self) -> dict[str, Any]:
         job = self._last_job
         return {
             "sensor": self.sensor, "state": self.machine.state.value,
-            "calibrated": self.pipeline.calibration is not None, "source": self.source,
+            "calibrated": self.tracker.calibration is not None, "source": self.source,
             "frames_in": self.frames_in, "frames_processed": self.frames_processed,
             "frames_dropped": self.frames_dropped, "frames_rejected": self.frames_rejected,
             "poses": self.poses, "fps": round(self.fps(), 2),

@@ -17,6 +17,8 @@ from typing import Any
 
 import tomllib
 
+from tracker.live import LOST_AFTER
+
 SENSOR_NAME = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$"
 _SENSOR_RE = re.compile(SENSOR_NAME)
 
@@ -51,7 +53,7 @@ class Settings:
     recent_frames: int = 50  # raw frames kept for ground estimation
     max_sensors: int = 16  # sessions (each holds a model instance)
     capture_timeout_s: float = 10.0  # a calibration capture fails after this long without frames
-    lost_after: int = 3  # frames without a person before the session reports "lost"
+    lost_after: int = LOST_AFTER  # frames without a person before the tracker loses them (tracker.live)
     torch_threads: int = 1  # the server shares its cores with the ingest and fan-out
     smoothing: bool = True  # One Euro pose filter between the model and the IK (model.smoothing)
     log_level: str = "info"

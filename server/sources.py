@@ -99,22 +99,16 @@ class PacedSource:
 
 def replay_npz(path: str | Path, *, loop: bool = True) -> tuple[Callable[[], Frames], int]:
     """Frames of a ``movin simulate`` session file at their recorded timing; (frames, empty_frames)."""
-    path = Path(path)
+    from sim.session_file import SessionFile, SessionFileError
+
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("points", "frame_offsets", "timestamps") if k not in data.files]
-            if missing:
-                raise SourceError(f"replay {str(path)!r}: not a session file, missing keys {missing}")
-            points = np.asarray(data["points"], dtype=np.float32)
-            offsets = np.asarray(data["frame_offsets"], dtype=np.int64)
-            stamps = np.asarray(data["timestamps"], dtype=np.float64)
-            empty = int(data["empty_frames"]) if "empty_frames" in data.files else 0
-    except (OSError, ValueError) as e:
-        raise SourceError(f"replay {str(path)!r}: cannot read it ({e})") from None
-    n = len(offsets) - 1
-    if n < 1 or points.ndim != 2 or points.shape[1] != 3 or offsets[-1] != len(points) or len(stamps) != n:
-        raise SourceError(f"replay {str(path)!r}: inconsistent session file ({n} frames, points "
-                          f"{points.shape}, {len(stamps)} timestamps, last offset {offsets[-1]})")
+        sf = SessionFile.load(path)
+    except SessionFileError as e:
+        raise SourceError(f"replay: {e}") from None
+    n, stamps, empty = sf.n_frames, sf.timestamps, sf.empty_frames
+    if n < 1:
+        raise SourceError(f"replay {str(path)!r}: the session has no frames")
+    frame_list = sf.frames()
     gaps = np.diff(stamps)
     period = float(np.median(gaps)) if len(gaps) else 1.0 / RATE_HZ
     durations = np.clip(np.append(gaps, period), 0.0, 1.0)
@@ -122,7 +116,7 @@ def replay_npz(path: str | Path, *, loop: bool = True) -> tuple[Callable[[], Fra
     def frames() -> Frames:
         while True:
             for i in range(n):
-                yield float(durations[i]), points[offsets[i]:offsets[i + 1]]
+                yield float(durations[i]), frame_list[i]
             if not loop:
                 return
 

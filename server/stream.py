@@ -16,10 +16,8 @@ import time
 from collections import OrderedDict
 from typing import Any
 
-import numpy as np
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from model.rotations import quat_apply_one
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.metrics import labels
 from server.protocol import encode_binary, encode_json, pose_message
@@ -28,21 +26,11 @@ FORMATS = ("json", "binary")
 CLOSE_UNSUPPORTED = 1003
 
 
-def wire_root_position(pose) -> np.ndarray:
-    """Joint 0's world position, as docs/protocol.md defines `root_position`.
-
-    The estimator's `root_position` is the pelvis (joint 1, which carries the translation in
-    Bandai data, under a static `joint_Root`). On the wire joint 0 sits where FK from it through
-    `offsets[1]` lands on the pelvis: on the floor under the pelvis, a root-motion root.
-    """
-    return np.asarray(pose.root_position, dtype=np.float64) - quat_apply_one(pose.rotations[0], pose.offsets[1])
-
-
 def result_message(result: FrameResult) -> dict:
     pose = result.pose
     if pose is None:
         raise ValueError(f"result_message: frame {result.seq} of {result.sensor!r} has no pose")
-    return pose_message(result.seq, result.timestamp, wire_root_position(pose), pose.rotations, pose.offsets,
+    return pose_message(result.seq, result.timestamp, pose.wire_root, pose.rotations, pose.offsets,
                         pose.contacts, result.latency_ms)
 
 

@@ -17,8 +17,9 @@ quaternion (x, y, z, w) -> (x, -y, -z, w) (``to_unity``, the only place the serv
 A frame is split over as many bundles as it takes to keep every datagram under
 ``MAX_DATAGRAM`` bytes (two for the 21 bones).
 
-``VmcSender.offer`` runs on the pipeline thread: it only swaps the newest pose into a one-slot
-mailbox (an older pose not yet sent is replaced and counted in ``dropped``); encoding and
+``VmcSender.offer`` runs on the pipeline thread: it only puts the newest pose into a one-slot
+mailbox (``server.queues.DropQueue(1)``: an older pose not yet sent is replaced and counted in
+``dropped``); encoding and
 ``sendto`` run on the sender's own thread, so a slow or absent receiver never stalls the pipeline.
 """
 
@@ -36,11 +37,12 @@ import numpy as np
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
+from model.pose import PoseFrame
 from model.rotations import quat_apply, quat_inv, quat_mul
 from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotations
+from server.queues import DropQueue
 
 if TYPE_CHECKING:
-    from model.runtime import PoseFrame
     from server.hub import FrameResult, Hub, Subscription
 
 log = logging.getLogger(__name__)
@@ -171,7 +173,9 @@ class VmcEncoder:
         positions = np.asarray(pose.positions, dtype=np.float64)
         if positions.shape != (len(BANDAI_JOINTS), 3):
             raise ValueError(f"VMC: pose has positions {positions.shape}, expected ({len(BANDAI_JOINTS)}, 3)")
-        pos, rot = self.retarget.apply(pose.rotations, pose.offsets, positions[_HIPS])
+        # VMC's root is the world origin and Hips carries the world position: model.pose's "origin" form
+        hips = pose.l_translations(root="origin")[_HIPS]
+        pos, rot = self.retarget.apply(pose.rotations, pose.offsets, hips)
         pos, rot = to_unity(pos, rot)
         return {name: (pos[i], rot[i]) for i, name in enumerate(BONE_MAP.values())}
 
@@ -204,9 +208,7 @@ class VmcSender:
         self.switch_after = switch_after
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
-        self._cond = threading.Condition()
-        self._pending: FrameResult | None = None
-        self._closed = False
+        self._mailbox: DropQueue[FrameResult] = DropQueue(1)
         self._following: str | None = sensor
         self._last_seen = 0.0
         self._t0 = time.perf_counter()
@@ -215,13 +217,17 @@ class VmcSender:
         self._hub: Hub | None = None
         self.sent_frames = 0
         self.sent_datagrams = 0
-        self.dropped = 0  # poses replaced before the sender thread took them
         self.errors = 0  # sendto failures (receiver gone, network down): counted, never raised
+
+    @property
+    def dropped(self) -> int:
+        """Poses replaced in the mailbox before the sender thread took them."""
+        return self._mailbox.dropped
 
     # --- hub side (pipeline thread) -------------------------------------------------------------
 
     def offer(self, result: FrameResult) -> None:
-        if result.pose is None or self._closed:
+        if result.pose is None or self._mailbox.closed:
             return
         now = time.perf_counter()
         if self.sensor is None and result.sensor != self._following:
@@ -229,11 +235,7 @@ class VmcSender:
                 return
             self._following = result.sensor
         self._last_seen = now
-        with self._cond:
-            if self._pending is not None:
-                self.dropped += 1
-            self._pending = result
-            self._cond.notify()
+        self._mailbox.put(result)
 
     # --- life cycle ------------------------------------------------------------------------------
 
@@ -250,21 +252,16 @@ class VmcSender:
         if self._hub is not None and self._handle is not None:
             self._hub.unsubscribe(self._handle)
             self._handle = None
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
+        self._mailbox.close()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         self._sock.close()
 
     def _run(self) -> None:
         while True:
-            with self._cond:
-                while self._pending is None and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                result, self._pending = self._pending, None
+            result = self._mailbox.get()
+            if result is None or self._mailbox.closed:  # closed: what is left is not sent
+                return
             try:
                 datagrams = self.encoder.encode(result.pose, time.perf_counter() - self._t0)
             except Exception:  # noqa: BLE001 - a bad pose must not kill the sender

@@ -28,6 +28,7 @@ from scipy.spatial import ConvexHull
 
 from model.bvh import Motion
 from model.kinematics import forward_kinematics
+from model.pose import local_translations
 from model.rotations import matrix_from_quat, quat_apply, quat_between, quat_mul
 from model.skeleton import Skeleton
 
@@ -191,16 +192,14 @@ def body_motion(motion: Motion, shape: BodyShape, *, floor_y: float = 0.0) -> Mo
     folded = fold_root(motion)
     sk = motion.skeleton
     offsets = scaled_offsets(sk, shape)
-    l_trans = np.broadcast_to(offsets, folded.l_translations.shape).copy()
     root = folded.l_translations[:, 1]
-    if shape.is_original:
-        l_trans[:, 2:] = folded.l_translations[:, 2:]
-        l_trans[:, 1] = root
-    else:
+    if not shape.is_original:
         k = shape.leg_scale
         centre = np.array([root[:, 0].mean(), floor_y, root[:, 2].mean()])
-        l_trans[:, 1] = centre + k * (root - centre)
-    l_trans[:, 0] = 0.0
+        root = centre + k * (root - centre)
+    l_trans = local_translations(root, folded.l_rotations, offsets, root="origin")
+    if shape.is_original:
+        l_trans[:, 2:] = folded.l_translations[:, 2:]
     return Motion(sk.with_offsets(offsets), folded.l_rotations, l_trans, motion.frame_time)
 
 
@@ -253,9 +252,7 @@ def reference_pose(skeleton: Skeleton, shape: BodyShape) -> ReferencePose:
                          f"{BANDAI_JOINTS[0]}..{BANDAI_JOINTS[-1]}), got joints {skeleton.names}")
     l_rot, hips_height = _reference_data()
     offsets = scaled_offsets(skeleton, shape)
-    l_trans = offsets.copy()
-    l_trans[0] = 0.0
-    l_trans[1] = [0.0, hips_height * shape.leg_scale, 0.0]
+    l_trans = local_translations(np.array([0.0, hips_height * shape.leg_scale, 0.0]), l_rot, offsets, root="origin")
     g_pos, g_rot = forward_kinematics(skeleton.parents, l_trans, l_rot)
     return ReferencePose(g_pos, matrix_from_quat(g_rot))
 

@@ -73,6 +73,7 @@ def cmd_simulate(argv: list[str]) -> int:
         if not Path(args.clip).is_file():
             raise ValueError(f"no BVH clip at {args.clip!r}")
         from sim.session import Rig, save_session, session_arrays
+        from sim.session_file import SessionFile
 
         rig = Rig(
             args.clip, seed=args.seed, empty_frames=args.empty_frames, body=args.body,
@@ -90,9 +91,10 @@ def cmd_simulate(argv: list[str]) -> int:
         print(f"movin simulate: error: {e}", file=sys.stderr)
         return 2
     session = session_arrays(rig)
-    counts = np.diff(session["frame_offsets"])
-    fg = np.add.reduceat(session["foreground"].astype(np.int64), session["frame_offsets"][:-1]) \
-        if len(session["foreground"]) else np.zeros(len(counts), dtype=np.int64)
+    sf = SessionFile(session)
+    counts = np.diff(sf.offsets)
+    fg = np.add.reduceat(sf.foreground.astype(np.int64), sf.offsets[:-1]) \
+        if len(sf.foreground) else np.zeros(len(counts), dtype=np.int64)
     fg[counts == 0] = 0
     clip = slice(rig.empty_frames, None)
     m = rig.placement.mount

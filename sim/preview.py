@@ -30,12 +30,14 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    offsets = session["frame_offsets"]
-    n_frames = len(offsets) - 1
+    from sim.session_file import SessionFile
+
+    sf = SessionFile(session)
+    n_frames = sf.n_frames
     if not 0 <= frame < n_frames:
         raise ValueError(f"preview frame {frame} out of range: the session has {n_frames} frames (0..{n_frames - 1})")
-    a, b = int(offsets[frame]), int(offsets[frame + 1])
-    s_pts = session["points"][a:b].astype(np.float64)
+    a, b = sf.frame_slice(frame).start, sf.frame_slice(frame).stop
+    s_pts = sf.frame(frame).astype(np.float64)
     fg = session["foreground"][a:b]
     beams = session["beam_index"][a:b]
     T = session["T_world_sensor"]

@@ -22,6 +22,7 @@ from model.skeleton import BANDAI_JOINTS
 from sim.body import BodyMesh, BodyShape, body_motion, build_body, estimate_floor, reference_pose
 from sim.lidar import LidarNoise, Mount, Scan, VirtualLidarSensor
 from sim.room import Room, floor_only, random_room
+from sim.session_file import SessionFile
 
 # Foot contact rule (see docs/session-format.md): a foot is planted when its ankle or its toe is
 # within CONTACT_HEIGHT of its standing height above the floor and that joint moves slower than
@@ -379,11 +380,10 @@ def session_arrays(rig: Rig) -> dict[str, np.ndarray]:
 
 
 def save_session(path: str | Path, session: dict[str, np.ndarray]) -> None:
-    """Write a session dict as an uncompressed .npz (loads with np.load, no pickle)."""
-    np.savez(path, **session)
+    """Write a session dict as an uncompressed .npz (``sim.session_file.SessionFile``, checked first)."""
+    SessionFile(session).save(path)
 
 
 def load_session(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a session file; scalars come back as 0-d arrays (use .item() or str())."""
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    """Read and check a session file; scalars come back as 0-d arrays (use .item() or str())."""
+    return SessionFile.load(path).arrays

@@ -1,7 +1,8 @@
 """Test doubles and scenes for the server tests (imported by tests/test_server_*.py).
 
-``FakeEstimator`` stands in for ``model.runtime.PoseEstimator`` in tests only: same methods and
-``PoseFrame`` fields, a pose whose root follows the centroid of the sampled points, so tests can
+``FakeEstimator`` stands in for ``model.runtime.PoseEstimator`` in tests only (a
+``tracker.Estimator``): it returns ``model.pose.PoseFrame``s whose root follows the centroid of the
+sampled points, so tests can
 check that the stream carries what the pipeline computed. ``scene()`` renders a furnished room with
 ``calibration.synthetic`` (the real segmenter runs on it).
 """
@@ -15,16 +16,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from model.pose import PoseFrame
 from model.skeleton import bandai_skeleton
-
-
-@dataclass(frozen=True)
-class FakePose:  # the fields of model.runtime.PoseFrame
-    root_position: np.ndarray
-    rotations: np.ndarray
-    offsets: np.ndarray
-    contacts: np.ndarray
-    positions: np.ndarray
 
 
 class FakeEstimator:
@@ -38,7 +31,7 @@ class FakeEstimator:
     def reset(self) -> None:
         self.resets += 1
 
-    def step(self, sampled: np.ndarray, valid: np.ndarray) -> FakePose:
+    def step(self, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
         self.threads.add(threading.current_thread().name)
         if self.delay_s:
             time.sleep(self.delay_s)
@@ -46,7 +39,7 @@ class FakeEstimator:
         J = self.skeleton.n_joints
         root = sampled[valid].mean(axis=0) if valid.any() else np.zeros(3)
         rotations = np.tile([0.0, 0.0, 0.0, 1.0], (J, 1))
-        return FakePose(root_position=root, rotations=rotations, offsets=self.skeleton.offsets.copy(),
+        return PoseFrame(root_position=root, rotations=rotations, offsets=self.skeleton.offsets.copy(),
                         contacts=np.array([1.0, 0.0]), positions=np.tile(root, (J, 1)))
 
 

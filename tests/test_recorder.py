@@ -10,13 +10,13 @@ import sys
 import textwrap
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from model.kinematics import forward_kinematics
+from model.pose import PoseFrame
 from model.rotations import quat_from_axis_angle, quat_mul
 from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotations
 from server.hub import FrameResult
@@ -32,20 +32,9 @@ from server.recorder import (
     read_recording,
     recording_motion,
     repair_recording,
-    rigid_transform,
-    sensor_transform,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@dataclass(frozen=True)
-class Pose:  # the fields of model.runtime.PoseFrame
-    root_position: np.ndarray
-    rotations: np.ndarray
-    offsets: np.ndarray
-    contacts: np.ndarray
-    positions: np.ndarray
 
 
 def T_demo() -> np.ndarray:
@@ -59,7 +48,7 @@ def T_demo() -> np.ndarray:
     return T
 
 
-def make_frames(n: int, seed: int = 0, *, start: float = 100.0) -> list[FrameResult]:
+def make_frames(n: int, seed: int = 0, *, start: float = 100.0, calibration=None) -> list[FrameResult]:
     """n synthetic 20 Hz frames: points, a person mask, and a walking-ish pose every frame but one."""
     rng = np.random.default_rng(seed)
     sk = bandai_skeleton()
@@ -75,13 +64,11 @@ def make_frames(n: int, seed: int = 0, *, start: float = 100.0) -> list[FrameRes
             l_rot = quat_mul(quat_from_axis_angle(0.3 * np.sin(0.2 * i + np.arange(22))[:, None]
                                                   * np.array([0.3, 1.0, 0.5])), tpose)
             offsets = sk.offsets * (1 + 0.002 * rng.standard_normal((22, 1)))  # predicted: a little noise
-            offsets[1] = [0.05 * i, 0.93, 2.0 + 0.02 * i]  # the pelvis walks
-            root = np.zeros(3)
-            lt = offsets.copy()
-            lt[0] = root
-            pos, _ = forward_kinematics(sk.parents, lt, l_rot)
-            pose = Pose(root, l_rot, offsets, np.array([0.8, 0.2]), pos)
-        out.append(FrameResult("demo", 10 + i, start + i / 20, s, w, fg, pose, {"total": 5.0 + i}, "tracking"))
+            root = np.array([0.05 * i, 0.93, 2.0 + 0.02 * i])  # the pelvis walks
+            pose = PoseFrame(root, l_rot, offsets, np.array([0.8, 0.2]), np.zeros((22, 3)))
+            pose.positions = forward_kinematics(sk.parents, pose.l_translations(), l_rot)[0]
+        out.append(FrameResult("demo", 10 + i, start + i / 20, s, w, fg, pose, {"total": 5.0 + i}, "tracking",
+                               calibration=calibration))
     return out
 
 
@@ -114,19 +101,31 @@ def test_point_cloud_round_trip_and_bad_messages():
         decode_point_cloud(bad)
 
 
-def test_rigid_transform_recovers_the_sensor_pose():
-    T = T_demo()
-    s = np.random.default_rng(2).normal(size=(50, 3))
-    w = s @ T[:3, :3].T + T[:3, 3]
-    T2, res = rigid_transform(s, w)
-    np.testing.assert_allclose(T2, T, atol=1e-9)
-    assert res < 1e-9
-    assert sensor_transform(s.astype(np.float32), None) is None
-    assert sensor_transform(np.zeros((5, 3)), np.zeros((5, 3))) is None  # degenerate
+class Cal:
+    """The parts of calibration.store.Calibration the recorder reads."""
+
+    def __init__(self, h: float, T: np.ndarray | None = None) -> None:
+        self.h = h
+        self.T_world_sensor = T_demo() if T is None else T
+
+    def to_dict(self, inline_background=True):
+        return {"format": "movin.calibration", "height": self.h, "inline": inline_background}
+
+
+def test_the_sensor_pose_is_the_calibration_of_the_frame(tmp_path):
+    """/tf carries T_world_sensor of the calibration each frame was processed with, once per change."""
+    T2 = T_demo()
+    T2[1, 3] = 1.5
+    frames = make_frames(4, calibration=Cal(1.2)) + make_frames(4, start=101.0, calibration=Cal(1.5, T2))
+    record(tmp_path / "r.mcap", frames)
+    got = read_recording(tmp_path / "r.mcap")
+    assert [t for t, _ in got.transforms] == pytest.approx([100.0, 101.0])
+    np.testing.assert_allclose(got.transforms[0][1], T_demo(), atol=1e-12)
+    np.testing.assert_allclose(got.transforms[1][1], T2, atol=1e-12)
 
 
 def test_write_and_read_back(tmp_path):
-    frames = make_frames(30)
+    frames = make_frames(30, calibration=Cal(1.2))
     rec = record(tmp_path / "r.mcap", frames)
     assert rec.stats.frames == 30 and rec.stats.poses == 29 and rec.stats.dropped == 0
     assert is_complete(tmp_path / "r.mcap")
@@ -143,8 +142,8 @@ def test_write_and_read_back(tmp_path):
         assert a.seq == b.seq and a.timestamp == b.timestamp and a.state == "tracking"
         np.testing.assert_array_equal(a.rotations, b.pose.rotations)  # JSON keeps doubles exactly
         np.testing.assert_array_equal(a.positions, b.pose.positions)
-    assert len(got.transforms) == 1  # the sensor did not move
-    np.testing.assert_allclose(got.transforms[0][1], T_demo(), atol=1e-5)
+    assert len(got.transforms) == 1 and len(got.calibrations) == 1  # one calibration, the sensor did not move
+    np.testing.assert_allclose(got.transforms[0][1], T_demo(), atol=1e-12)
     stream = list(iter_recording_frames(tmp_path / "r.mcap"))
     assert len(stream) == 30
     assert stream[3][0] == pytest.approx(frames[3].timestamp, abs=1e-9)
@@ -272,13 +271,10 @@ def test_bvh_export_is_exact_for_a_fixed_skeleton(tmp_path):
         if f.pose is None:
             fixed.append(f)
             continue
-        off = sk.offsets.copy()
-        off[1] = f.pose.offsets[1]
-        lt = off.copy()
-        lt[0] = 0
-        pos, _ = forward_kinematics(sk.parents, lt, f.pose.rotations)
+        pose = f.pose.copy(offsets=sk.offsets.copy())
+        pose.positions = forward_kinematics(sk.parents, pose.l_translations(), pose.rotations)[0]
         fixed.append(FrameResult(f.sensor, f.seq, f.timestamp, f.s_points, f.w_points, f.foreground,
-                                 Pose(np.zeros(3), f.pose.rotations, off, f.pose.contacts, pos), {}, f.state))
+                                 pose, {}, f.state))
     record(tmp_path / "r.mcap", fixed)
     m = recording_motion(read_recording(tmp_path / "r.mcap"))
     assert m.n_frames == 12 and m.frame_time == 0.05
@@ -286,9 +282,9 @@ def test_bvh_export_is_exact_for_a_fixed_skeleton(tmp_path):
     for k, f in enumerate(fixed):
         if f.pose is not None:
             np.testing.assert_allclose(g[k], f.pose.positions, atol=1e-9)
-    # the bridged frame lies between its neighbours
-    mid = (fixed[4].pose.offsets[1] + fixed[6].pose.offsets[1]) / 2
-    np.testing.assert_allclose(m.l_translations[5, 1], mid, atol=1e-12)
+    # the bridged frame's root (on the floor under the pelvis, the wire form) lies between its neighbours
+    mid = (fixed[4].pose.wire_root + fixed[6].pose.wire_root) / 2
+    np.testing.assert_allclose(m.l_translations[5, 0], mid, atol=1e-12)
 
 
 def test_bvh_export_without_poses_says_so(tmp_path):
@@ -300,27 +296,18 @@ def test_bvh_export_without_poses_says_so(tmp_path):
 
 
 def test_calibration_is_recorded_when_it_changes(tmp_path):
-    class Cal:
-        def __init__(self, h):
-            self.h = h
-
-        def to_dict(self, inline_background=True):
-            return {"format": "movin.calibration", "height": self.h, "inline": inline_background}
-
-    current = {"cal": Cal(1.0)}
-    rec = Recorder(tmp_path / "r.mcap", "demo", calibration=lambda: current["cal"])
-    frames = make_frames(6)
-    for i, f in enumerate(frames):
-        if i == 3:
-            time.sleep(0.1)  # the writer takes the first frames before the change
-            current["cal"] = Cal(1.5)
+    """Each frame carries the calibration it was processed with: the writer records the change at
+    the first frame of the new one, however late it gets to the frames (no race to hide)."""
+    first, second = Cal(1.0), Cal(1.5)
+    frames = make_frames(3, calibration=first) + make_frames(3, start=100.15, calibration=second)
+    rec = Recorder(tmp_path / "r.mcap", "demo")
+    for f in frames:
         rec.offer(f)
-        time.sleep(0.01)
     rec.stop()
     got = read_recording(tmp_path / "r.mcap")
     assert [c["height"] for _, c in got.calibrations] == [1.0, 1.5]
     assert got.calibrations[0][1]["inline"] is True
-    assert got.calibrations[0][0] == pytest.approx(frames[0].timestamp)
+    assert [t for t, _ in got.calibrations] == pytest.approx([frames[0].timestamp, frames[3].timestamp])
 
 
 # --- the REST API on a real server ---------------------------------------------------------------
@@ -417,7 +404,7 @@ class MovingEstimator:
     def reset(self) -> None:
         self.steps = 0  # the swing depends on the steps since the reset: history matters, as in the model
 
-    def step(self, sampled: np.ndarray, valid: np.ndarray) -> Pose:
+    def step(self, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
         self.steps += 1
         sk = self.skeleton
         root = sampled[valid].mean(axis=0) if valid.any() else np.zeros(3)
@@ -425,11 +412,9 @@ class MovingEstimator:
         swing = 0.4 * np.sin(0.3 * self.steps + np.arange(sk.n_joints))[:, None] * np.array([1.0, 0.3, 0.5])
         rot = quat_mul(quat_from_axis_angle(swing), bandai_tpose_rotations())
         rot[0] = [0, 0, 0, 1]
-        lt = sk.offsets.copy()
-        lt[0] = 0
-        lt[1] = root
-        pos, _ = forward_kinematics(sk.parents, lt, rot)
-        return Pose(root, rot, sk.offsets.copy(), np.array([0.9, 0.1]), pos)
+        pose = PoseFrame(root, rot, sk.offsets.copy(), np.array([0.9, 0.1]), np.zeros((sk.n_joints, 3)))
+        pose.positions = forward_kinematics(sk.parents, pose.l_translations(root="origin"), rot)[0]
+        return pose
 
 
 @pytest.fixture
@@ -489,9 +474,7 @@ def test_recording_api_round_trip(live, tmp_path):
             continue
         # what was streamed is what was recorded (float32 on the wire) ...
         np.testing.assert_allclose(np.array(m["rotations"]), p.rotations, atol=1e-6)
-        from server.stream import wire_root_position
-
-        np.testing.assert_allclose(np.array(m["root_position"]), wire_root_position(p), atol=1e-6)
+        np.testing.assert_allclose(np.array(m["root_position"]), p.wire_root, atol=1e-6)
         # ... and the BVH's FK lands on the joints the server computed for that pose
         h.loadPose(k)
         ref = np.array([list(j.PositionWorld) for j in layout]) * 0.01
@@ -583,7 +566,7 @@ def _estimator_factory():
     checkpoint = os.environ.get("MOVIN_DEMO_CHECKPOINT") or (str(SHIPPED) if SHIPPED.exists() else None)
     if checkpoint is None:
         return (lambda: (MovingEstimator(), None)), "stand-in estimator (no model weights yet)"
-    from server.pipeline import load_estimator
+    from tracker import load_estimator
 
     return (lambda: load_estimator(checkpoint)), f"model {checkpoint}"
 
@@ -595,7 +578,7 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
 
     from server.app import create_app
     from server.main import ServerThread
-    from server.offline import load_source, run_pipeline, source_calibration
+    from server.offline import infer, load_source, source_calibration
     from server.settings import Settings
     from tests.server_doubles import scene
 
@@ -621,14 +604,15 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
     assert info["poses"] >= 30 and rec.calibration is not None
     src = load_source(path)
     estimator, ik = factory()
-    from server.pipeline import make_smoother
+    from tracker import LiveTracker, make_smoother
 
     # as `movin infer` runs it: smoothing on, like the live server's default
-    offline = run_pipeline(src.frames, source_calibration(src, None), estimator, ik, smoother=make_smoother(estimator))
+    tracker = LiveTracker(estimator, ik=ik, smoother=make_smoother(estimator))
+    offline = [r.pose for r in infer(src, source_calibration(src, None), tracker)]
     live = {p.seq: p for p in rec.poses}
     seqs = [f.seq for f in rec.frames]
     worst, compared = 0.0, 0
-    for i, pose, _ in offline:
+    for i, pose in enumerate(offline):
         if seqs[i] in live:
             assert pose is not None, f"frame {seqs[i]}: a live pose, none offline"
             worst = max(worst, float(np.abs(pose.positions - live[seqs[i]].positions).max()))

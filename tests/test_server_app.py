@@ -491,15 +491,16 @@ def test_replay_source_calibrates_from_its_empty_prefix_and_streams(tmp_path, sc
 
 
 def test_replay_of_a_recording_uses_the_recorded_calibration(tmp_path, sc):
+    from calibration.calibrator import Calibrator
     from server.hub import FrameResult
-    from server.pipeline import Calibrator
     from server.recorder import Recorder
     from server.sources import make_source
 
     calibration = Calibrator(tmp_path / "elsewhere").fit("cam", sc.empty[:5], ground=True, background=True)
-    recorder = Recorder(tmp_path / "take.mcap", "cam", calibration=lambda: calibration)
+    recorder = Recorder(tmp_path / "take.mcap", "cam")
     for i, f in enumerate(sc.people[:20]):
-        recorder.offer(FrameResult("cam", i, 100.0 + i / 20, f, None, None, None, {"total": 0.0}, "tracking"))
+        recorder.offer(FrameResult("cam", i, 100.0 + i / 20, f, None, None, None, {"total": 0.0}, "tracking",
+                                   calibration=calibration))
     recorder.stop()
     source = make_source(f"replay:{tmp_path / 'take.mcap'}", "cam")
     data = tmp_path / "data"

@@ -1,4 +1,8 @@
-"""server.session: the guarded state machine, drop-oldest queue, capture jobs, tracking/lost."""
+"""server.session: the guarded state machine, drop-oldest queue, capture jobs, tracking/lost.
+
+The sessions run a real ``tracker.LiveTracker`` with the fake estimator and a stand-in segmenter
+that finds the person (or not), blocks or fails on command.
+"""
 
 from __future__ import annotations
 
@@ -9,10 +13,11 @@ import numpy as np
 import pytest
 from server_doubles import FakeEstimator
 
+from calibration.segment import Segmentation
 from server.hub import Hub
 from server.metrics import Metrics, labels
-from server.pipeline import PipelineOutput
 from server.session import InvalidTransition, Session, SessionBusy, SessionState, StateMachine
+from tracker import LiveTracker
 
 S = SessionState
 
@@ -46,38 +51,29 @@ def test_expect_guards_against_a_race():
         m.to(S.TRACKING, expect=S.LOST)
 
 
-class _StubPipeline:
-    """Controls found/not found and how long a frame takes."""
+class _Scene:
+    """A stand-in segmenter (and its factory): the person found or not, a call blocked or failing."""
 
-    def __init__(self, delay_s: float = 0.0) -> None:
-        self.calibration = None
-        self.delay_s = delay_s
+    def __init__(self) -> None:
         self.found = True
-        self.resets = 0
         self.fail_on: set[int] = set()
         self.calls = 0
         self.release = threading.Event()
         self.release.set()
         self.entered = threading.Event()
 
-    def set_calibration(self, calibration) -> None:
-        self.calibration = calibration
+    def __call__(self, calibration) -> _Scene:
+        return self
 
-    def reset(self) -> None:
-        self.resets += 1
-
-    def process(self, s_points, *, estimate=True, coast=False):
+    def apply(self, s_points):
         self.entered.set()
         self.release.wait(5)
         self.calls += 1
         if self.calls in self.fail_on:
             raise RuntimeError("boom")
-        if self.delay_s:
-            time.sleep(self.delay_s)
-        if self.calibration is None:
-            return PipelineOutput(None, None, None, False, "not calibrated", {})
-        pose = object() if (estimate and self.found) else None
-        return PipelineOutput(s_points, np.zeros(len(s_points), bool), pose, pose is not None, "ok", {"segment": 0.1})
+        n = len(s_points)
+        return Segmentation(s_points, np.zeros(n, bool), np.zeros((256, 3), np.float32), np.full(256, self.found),
+                            self.found, "ok" if self.found else "no person")
 
 
 class _Calibrator:
@@ -102,11 +98,11 @@ class _Collect:
         self.event.set()
 
 
-def _session(pipeline=None, calibrator=None, **kw) -> tuple[Session, _Collect, Metrics]:
+def _session(scene=None, calibrator=None, lost_after=3, **kw) -> tuple[Session, _Collect, Metrics]:
     hub, metrics, out = Hub(), Metrics(), _Collect()
     hub.subscribe("x", out)
-    s = Session("x", hub=hub, metrics=metrics, pipeline=pipeline or _StubPipeline(),
-                calibrator=calibrator or _Calibrator(), **kw)
+    tracker = LiveTracker(FakeEstimator(), segmenter_factory=scene or _Scene(), lost_after=lost_after)
+    s = Session("x", hub=hub, metrics=metrics, tracker=tracker, calibrator=calibrator or _Calibrator(), **kw)
     s.start()
     return s, out, metrics
 
@@ -125,9 +121,9 @@ def _pts(n=5):
 
 
 def test_queue_drops_the_oldest_frame_and_counts_it():
-    pipe = _StubPipeline()
+    pipe = _Scene()
     pipe.release.clear()  # the worker blocks on the first frame
-    s, out, metrics = _session(pipe, queue_size=2)
+    s, out, metrics = _session(pipe, queue_size=2, calibration={"c": 1})
     try:
         s.submit(0.0, _pts())
         assert pipe.entered.wait(2)
@@ -157,35 +153,21 @@ def test_timestamp_is_echoed_and_arrays_are_read_only():
         s.stop()
 
 
-def test_pipeline_runs_on_the_worker_thread_not_the_caller():
-    from server.pipeline import Pipeline
-
-    class _Seg:
-        def __init__(self, calibration):
-            pass
-
-        def apply(self, s_points):
-            from calibration.segment import Segmentation
-
-            n = len(s_points)
-            return Segmentation(s_points, np.ones(n, bool), np.zeros((256, 3), np.float32),
-                                np.ones(256, bool), True, "ok")
-
-    est = FakeEstimator()
-    s, out, _ = _session(Pipeline(est, None, _Seg), calibration={"c": 1})
+def test_the_tracker_runs_on_the_worker_thread_not_the_caller():
+    s, out, _ = _session(calibration={"c": 1})
     try:
         s.submit(0.0, _pts())
         assert out.event.wait(2)
-        assert est.threads == {"session-x"}
-        assert out.results[0].pose is not None
+        assert s.tracker.estimator.threads == {"session-x"}
+        assert out.results[0].pose is not None and out.results[0].calibration == {"c": 1}
     finally:
         s.stop()
 
 
 def test_a_failing_frame_is_counted_and_the_session_goes_on():
-    pipe = _StubPipeline()
+    pipe = _Scene()
     pipe.fail_on = {1}
-    s, out, metrics = _session(pipe)
+    s, out, metrics = _session(pipe, calibration={"c": 1})
     try:
         s.submit(0.0, _pts())
         s.submit(1.0, _pts())
@@ -197,7 +179,7 @@ def test_a_failing_frame_is_counted_and_the_session_goes_on():
 
 
 def test_lost_after_consecutive_misses_then_tracking_again():
-    pipe = _StubPipeline()
+    pipe = _Scene()
     s, out, _ = _session(pipe, calibration={"c": 1}, lost_after=2)
     try:
         states = []
@@ -208,7 +190,9 @@ def test_lost_after_consecutive_misses_then_tracking_again():
             assert _wait(lambda n=n: len(out.results) == n + 1)
             states.append(out.results[-1].state)
         assert states == ["tracking", "tracking", "lost", "lost", "tracking"]
-        assert pipe.resets == 1  # the pose history restarts for the next person
+        poses = [r.pose is not None for r in out.results]
+        assert poses == [True, True, True, False, True]  # the 2nd miss still coasts, then lost
+        assert s.tracker.estimator.resets == 2  # the first step, and the next person's fresh history
     finally:
         s.stop()
 

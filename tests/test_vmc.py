@@ -5,7 +5,6 @@ from __future__ import annotations
 import struct
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -16,27 +15,19 @@ from pythonosc.osc_message import OscMessage
 from pythonosc.parsing import osc_types
 
 from model.kinematics import forward_kinematics
+from model.pose import PoseFrame
 from model.rotations import quat_apply, quat_from_axis_angle, quat_mul
 from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotations
 from server.hub import FrameResult, Hub
 from server.vmc import BONE_MAP, MAX_DATAGRAM, VmcEncoder, VmcSender, to_unity
 
 
-@dataclass(frozen=True)
-class Pose:  # the fields of model.runtime.PoseFrame that VMC reads
-    root_position: np.ndarray
-    rotations: np.ndarray
-    offsets: np.ndarray
-    contacts: np.ndarray
-    positions: np.ndarray
-
-
-def make_pose(l_rot: np.ndarray, hips: tuple[float, float, float] = (0.3, 0.95, 2.5)) -> Pose:
+def make_pose(l_rot: np.ndarray, hips: tuple[float, float, float] = (0.3, 0.95, 2.5)) -> PoseFrame:
     sk = bandai_skeleton()
-    offsets = sk.offsets.copy()
-    offsets[1] = hips  # joint_Root sits at the origin; the Hips offset is the pelvis position
-    pos, _ = forward_kinematics(sk.parents, offsets, l_rot)
-    return Pose(pos[1].copy(), l_rot, offsets, np.array([0.9, 0.1]), pos)
+    pose = PoseFrame(np.asarray(hips, dtype=np.float64), l_rot, sk.offsets.copy(), np.array([0.9, 0.1]),
+                     np.zeros((22, 3)))
+    pos, _ = forward_kinematics(sk.parents, pose.l_translations(root="origin"), l_rot)
+    return pose.copy(root_position=pos[1].copy(), positions=pos)  # the pelvis where FK put it (l_rot[0] may turn it)
 
 
 def random_rotations(rng: np.random.Generator, scale: float = 0.6) -> np.ndarray:
@@ -135,14 +126,14 @@ def test_ok_as_int_option_and_bad_arguments():
         VmcSender("127.0.0.1", 70000)
     with pytest.raises(ValueError, match="positions"):
         bad = make_pose(bandai_tpose_rotations())
-        VmcEncoder().bones(Pose(bad.root_position, bad.rotations, bad.offsets, bad.contacts, bad.positions[:5]))
+        VmcEncoder().bones(PoseFrame(bad.root_position, bad.rotations, bad.offsets, bad.contacts, bad.positions[:5]))
 
 
 def test_nan_bones_are_not_sent():
     pose = make_pose(bandai_tpose_rotations())
     rot = pose.rotations.copy()
     rot[BANDAI_JOINTS.index("Hand_L")] = np.nan
-    items = [i for d in VmcEncoder().encode(Pose(pose.root_position, rot, pose.offsets, pose.contacts,
+    items = [i for d in VmcEncoder().encode(PoseFrame(pose.root_position, rot, pose.offsets, pose.contacts,
                                                  pose.positions), 0.0) for i in message_items(d)]
     names = [args[0] for a, _, args in items if a == "/VMC/Ext/Bone/Pos"]
     assert "LeftHand" not in names and "Head" in names
@@ -236,7 +227,7 @@ def test_follows_one_sensor_at_a_time():
     empty = np.zeros((0, 3), np.float32)
     sender.offer(FrameResult("a", 0, 0.0, empty, None, None, pose, {}, "tracking"))
     sender.offer(FrameResult("b", 0, 0.0, empty, None, None, pose, {}, "tracking"))
-    assert sender._pending.sensor == "a" and sender.dropped == 0
+    assert sender._mailbox.get(timeout=0).sensor == "a" and sender.dropped == 0
     sender.close()
 
 

@@ -1,0 +1,90 @@
+"""`movin bench`: per-stage latency percentiles of the live tracker at batch 1, one core.
+
+It simulates the bundled demo clip once, calibrates from its empty-room frames and runs the same
+`tracker.LiveTracker` a live session runs (segmentation, model, smoothing, IK, the lost/found
+rule) over the clip, back to back and then paced as a sensor sends frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+PERCENTILES = (("p50", 50), ("p90", 90), ("p99", 99))
+STAGE_NAMES = {"segment": "calibration_apply", "model": "model", "smooth": "smoothing", "ik": "ik",
+               "total": "whole_frame"}
+WARM_UP = 20  # frames not timed
+
+
+def stage_percentiles(results: list) -> tuple[int, dict[str, dict[str, float]]]:
+    """(frames with a pose, {stage: {p50, p90, p99, mean}} in ms) over the results that have a pose."""
+    stages: dict[str, list[float]] = {}
+    for r in results:
+        if r.pose is None:
+            continue
+        for k, v in r.latency_ms.items():
+            stages.setdefault(k, []).append(v)
+    return len(stages.get("total", [])), {
+        STAGE_NAMES.get(k, k): {p: round(float(np.percentile(v, q)), 3) for p, q in PERCENTILES}
+        | {"mean": round(float(np.mean(v)), 3)}
+        for k, v in stages.items()
+    }
+
+
+def cmd_bench(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="movin bench", description="Per-stage latency percentiles at batch 1, one core.")
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--distance", type=float, default=3.0)
+    ap.add_argument("--rate", type=float, default=20.0,
+                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only)")
+    ap.add_argument("--json", help="write the JSON here too")
+    args = ap.parse_args(argv)
+    import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
+
+    torch.set_num_threads(1)
+    from calibration.store import calibrate_empty_room
+    from model.bvh import read_bvh
+    from model.runtime import PoseEstimator
+    from sim.assets import demo_clip_path
+    from sim.session import simulate_session
+    from sim.session_file import SessionFile
+    from tracker import build_tracker
+
+    motion = read_bvh(demo_clip_path(), fps=20)
+    session = SessionFile(simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance))
+    frames = session.frames()
+    calibration = calibrate_empty_room(frames[:10])
+    est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
+    clip = frames[10:]
+    reps = [clip[i % len(clip)] for i in range(args.frames + WARM_UP)]
+
+    def timed(rate_hz: float) -> tuple[int, int, dict]:
+        tracker = build_tracker(est, calibration=calibration)  # a fresh start, as a new session
+        results = list(tracker.run(reps, rate_hz=rate_hz))[WARM_UP:]
+        n_person, stages = stage_percentiles(results)
+        return len(results), n_person, stages
+
+    n, n_person, stages = timed(0.0)
+    report = {
+        "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "model_backend": est.backend},
+        "frames": n,
+        "frames_with_person": n_person,
+        "stages_ms": stages,
+    }
+    if args.rate > 0:
+        print(f"bench: {n} frames back to back done; now {args.frames + WARM_UP} paced at {args.rate:g} Hz "
+              f"({(args.frames + WARM_UP) / args.rate:.0f} s)", file=sys.stderr)
+        _, _, paced = timed(args.rate)
+        report["paced"] = {"rate_hz": args.rate, "stages_ms": paced}
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text)
+    return 0

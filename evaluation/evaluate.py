@@ -1,0 +1,151 @@
+"""`movin evaluate`: simulate the test clips, run the live tracker on them, score the paper's metrics.
+
+Each clip is simulated once (`sim.session.simulate_session`), calibrated from its empty-room frames
+and segmented once; every row (the model with and without IK and smoothing, ablations, the
+non-learned baseline) then runs the segmented frames through its own `tracker.LiveTracker`, with the
+live session's rule for losing and finding the person (`LiveTracker.track`), so the scores are
+those of the poses a live session makes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _test_clips(motion_dir: Path) -> list[Path]:
+    from model.dataset import find_clips
+
+    return find_clips(motion_dir, REPO / "data")["test"]
+
+
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0) -> dict:
+    """Simulate one clip, run every estimator through the live tracker -> {"pred": {row: arrays}, "gt": arrays}.
+
+    ``estimators``: {row: (estimator, use_ik, smoothing config or None)}.
+    """
+    from calibration.segment import Segmenter
+    from calibration.store import calibrate_empty_room
+    from model.bvh import read_bvh
+    from model.kinematics import forward_kinematics
+    from model.pose import local_translations
+    from model.rotations import quat_from_matrix, quat_mul
+    from model.skeleton import bandai_skeleton
+    from sim.session import simulate_session
+    from sim.session_file import SessionFile
+    from tracker import build_tracker
+
+    motion = read_bvh(clip, fps=20)
+    if max_frames:
+        motion = motion.slice(0, max_frames)
+    session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body="original"))
+    frames = session.frames()
+    n_empty = session.empty_frames
+    calibration = calibrate_empty_room(frames[:n_empty])
+    T_clip_cal = session.T_world_sensor @ np.linalg.inv(calibration.T_world_sensor)
+    R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
+    q_R = quat_from_matrix(R)
+    gt = {
+        "positions": session["gt_joint_positions"][n_empty:],
+        "rotations": session["gt_rotations"][n_empty:],
+        "root": session["gt_root_positions"][n_empty:],
+        "contacts": session["gt_contacts"][n_empty:],
+    }
+    out = {}
+    sk = bandai_skeleton()
+    # Segmentation does not depend on the estimator: run it once and give every row the same
+    # segmented frames, through its own tracker's stages after segmentation (model, smoothing, IK).
+    segmenter = Segmenter(calibration)
+    segs = [segmenter.apply(f) for f in frames[n_empty:]]
+    for row, (est, use_ik, *smoothing) in estimators.items():
+        config = smoothing[0] if smoothing else None
+        tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False)
+        poses = [tracker.track(seg) for seg in segs]  # a new tracker resets the estimator first
+        F = len(poses)
+        pos = np.full((F, sk.n_joints, 3), np.nan)
+        rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
+        root = np.full((F, 3), np.nan)
+        contacts = np.zeros((F, 2))
+        last = None
+        for k, p in enumerate(poses):
+            last = p if p is not None else last
+            if last is None:
+                continue
+            rots = last.rotations.copy()
+            rots[1] = quat_mul(q_R, rots[1])  # calibrated world -> clip world
+            root_w = R @ last.root_position + t
+            l_trans = local_translations(root_w, rots, last.offsets, root="origin")
+            pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
+            rot[k], root[k], contacts[k] = rots, root_w, last.contacts
+        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts}
+    return {"pred": out, "gt": gt}
+
+
+def cmd_evaluate(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
+    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: the test split of the shared data)")
+    ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
+    ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
+    ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
+                    help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
+    ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
+    ap.add_argument("--max-clips", type=int, default=0)
+    ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
+    ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--json", help="write the metrics as JSON here")
+    ap.add_argument("--plot", help="per-joint error plot (PNG)")
+    args = ap.parse_args(argv)
+    from model.metrics import MetricAccumulator, format_table, plot_per_joint
+    from model.runtime import PoseEstimator
+
+    clips = [Path(p) for p in args.bvh] if args.bvh else _test_clips(args.motion)
+    if args.max_clips:
+        clips = clips[: args.max_clips]
+    if not clips:
+        print("evaluate: no clips", file=sys.stderr)
+        return 2
+    from model.smoothing import SmoothingConfig
+
+    smooth = None if args.no_smoothing else SmoothingConfig()
+    main = PoseEstimator.from_checkpoint(args.checkpoint)
+    estimators = {"MOVIN (ours)": (main, True, smooth), "MOVIN (ours), no IK": (main, False, smooth)}
+    if smooth is not None:
+        estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
+    for item in args.ablation:
+        name, _, ck = item.partition("=")
+        estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
+    if not args.no_baseline:
+        from model.baseline import PointFitBaseline
+
+        estimators["non-learned baseline"] = (PointFitBaseline(), False, smooth)
+    from tqdm import tqdm
+
+    accs = {row: MetricAccumulator() for row in estimators}
+    missing = dict.fromkeys(estimators, 0)
+    total = 0
+    for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames)
+        total += len(res["gt"]["root"])
+        for row, pred in res["pred"].items():
+            # Frames before the first detection have no pose: they are counted, not scored.
+            valid = np.isfinite(pred["root"]).all(axis=1)
+            missing[row] += int((~valid).sum())
+            accs[row].add(pred, {**res["gt"], "valid": valid})
+    rows = {row: acc.result() | {"frames_without_pose": missing[row], "frames_total": total}
+            for row, acc in accs.items()}
+    print(format_table(rows))
+    for row in rows:
+        print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
+    if args.json:
+        doc = {"clips": [c.name for c in clips], "rows": rows}
+        Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
+    if args.plot:
+        plot_per_joint(rows, args.plot)
+    return 0
