@@ -41,9 +41,6 @@ class Box:
         R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
         return (_CORNERS * np.asarray(self.size)) @ R.T + np.asarray(self.centre)
 
-    def footprint_radius(self) -> float:
-        return 0.5 * float(np.hypot(self.size[0], self.size[2]))
-
 
 @dataclass(frozen=True)
 class Room:

@@ -55,7 +55,8 @@ class SessionFile:
         if "empty_frames" in self.arrays:
             e = self.arrays["empty_frames"]
             if np.ndim(e) != 0 or not np.issubdtype(np.asarray(e).dtype, np.integer) or not 0 <= int(e) <= F:
-                raise SessionFileError(f"{where}: 'empty_frames' is {e!r}, expected an integer in 0..{F}")
+                raise SessionFileError(f"{where}: 'empty_frames' is {np.asarray(e).tolist()!r}, "
+                                       f"expected an integer in 0..{F}")
         self.sensor: SensorSpec | None = None
         if "sensor" in self.arrays:
             try:

@@ -2,8 +2,9 @@
 
 The estimator is a test double (tests/server_doubles.py); everything else is the production code:
 protocol, sessions, the real segmenter and calibration store, REST, auth. A module-wide "good"
-sensor streams a walking person at 20 Hz the whole time, and every robustness test checks that it
-kept its rate while another connection misbehaved.
+sensor streams a walking person at 20 Hz the whole time, and every robustness test checks, by
+counting, that it went on while another connection misbehaved (``Unharmed``); that it also kept its
+rate is timed by one slow test (``test_good_keeps_its_rate_while_others_misbehave``).
 """
 
 from __future__ import annotations
@@ -152,7 +153,28 @@ def live(tmp_path_factory, sc):
 
 
 class Unharmed:
-    """Checks that 'good' kept its rate and dropped nothing while a test misbehaved elsewhere."""
+    """Counts that 'good' went on while a test misbehaved elsewhere: every frame it received by the
+    check was processed or counted as dropped, its client still gets poses, the server is healthy.
+    Nothing here depends on how fast the machine is (the waits are deadlines, not rates)."""
+
+    def __init__(self, live):
+        self.srv, self.feeder, self.counter = live
+
+    def check(self):
+        received = _sensor(self.srv, "good")["frames_in"]
+        poses = len(self.counter.messages)
+
+        def drained():
+            info = _sensor(self.srv, "good")
+            return info["frames_processed"] + info["frames_dropped"] >= received
+
+        assert _wait(drained, 20), f"'good' did not get through the {received} frames it received"
+        assert _wait(lambda: len(self.counter.messages) > poses, 20), "'good' stopped sending poses"
+        assert httpx.get(f"{self.srv.url}/api/health").json()["status"] == "ok"
+
+
+class RateWatch:
+    """Times that 'good' kept its rate and dropped nothing meanwhile (the slow test only)."""
 
     def __init__(self, live):
         self.srv, self.feeder, self.counter = live
@@ -168,7 +190,28 @@ class Unharmed:
         assert sent >= 0.8 * 20 * (elapsed - 0.1), f"feeder fell behind: {sent} frames in {elapsed:.2f} s"
         assert got >= 0.8 * sent, f"'good' got {got} poses for {sent} frames in {elapsed:.2f} s"
         assert _sensor(self.srv, "good")["frames_dropped"] == self.dropped0
-        assert httpx.get(f"{self.srv.url}/api/health").json()["status"] == "ok"
+
+
+@pytest.mark.slow
+def test_good_keeps_its_rate_while_others_misbehave(live, sc):
+    """Timed, so slow (CI runs it): a client that never reads and a flooding driver at once, while
+    'good' keeps 20 Hz with no drops."""
+    srv = live[0]
+    watch = RateWatch(live)
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", srv.port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall((f"GET /ws/pose/good HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    try:
+        with connect(f"{srv.ws_url}/ws/lidar/flood2") as ws:
+            for _ in range(60):
+                ws.send(_frame(sc.empty[0][:50]))
+            time.sleep(2.0)
+        watch.check()
+    finally:
+        sock.close()
 
 
 # --- streaming -----------------------------------------------------------------------------------

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import threading
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -68,30 +67,27 @@ def test_a_stuck_client_drops_and_counts_while_the_publisher_never_waits():
         server.hub.publish(results[0])
         while ws.blocked == 0:  # pose 0 is stuck in send
             await asyncio.sleep(0.001)
-        publish_s: list[float] = []
-
-        def publish():
-            for r in results[1:]:
-                t = time.perf_counter()
-                server.hub.publish(r)
-                publish_s.append(time.perf_counter() - t)
-
-        thread = threading.Thread(target=publish)
+        # The publisher (the pipeline thread) runs all 19 while the client is stuck: it never
+        # waits for the client (were it to, it would still be blocked when this loop gives up).
+        thread = threading.Thread(target=lambda: [server.hub.publish(r) for r in results[1:]])
         thread.start()
-        while thread.is_alive():
+        for _ in range(2000):
+            if not thread.is_alive():
+                break
             await asyncio.sleep(0.005)
-        await asyncio.sleep(0.05)
+        published_while_stuck = not thread.is_alive() and ws.blocked == 1 and len(ws.sent) == 1
         dropped = server.metrics.counter("movin_client_frames_dropped_total", labels(sensor="x"))
         ws.unblock.set()  # the client reads again: it gets the newest poses
-        await asyncio.sleep(0.05)
+        while len(ws.sent) < 4:
+            await asyncio.sleep(0.001)
         ws.gone.set()
-        await asyncio.wait_for(task, 2)
-        return ws, server, dropped, max(publish_s)
+        await asyncio.wait_for(task, 5)
+        return ws, server, dropped, published_while_stuck
 
-    ws, server, dropped, worst_publish = asyncio.run(main())
-    # one pose stuck in send, two queued: the other 17 dropped, counted
+    ws, server, dropped, published_while_stuck = asyncio.run(main())
+    assert published_while_stuck
+    # one pose stuck in send, two queued: the other 17 dropped, counted (on the publishing thread)
     assert dropped == 17
-    assert worst_publish < 0.01
     seqs = [decode_message(m)["seq"] for m in ws.sent[1:]]
     assert seqs == [0, 18, 19]
     assert decode_message(ws.sent[0])["type"] == "skeleton"

@@ -152,7 +152,7 @@ class RawOscServer(osc_server.ThreadingOSCUDPServer):
 
 
 def test_live_stream_to_python_osc_server():
-    """A 20 Hz feed through a Hub reaches a real python-osc server on loopback within 3 s."""
+    """Poses through a Hub reach a real python-osc server on loopback: every bone of every pose."""
     received: list[tuple[float, str]] = []
     disp = osc_dispatcher.Dispatcher()
     disp.map("/VMC/Ext/Bone/Pos", lambda addr, name, *vals: received.append((time.perf_counter(), name)))
@@ -167,22 +167,19 @@ def test_live_stream_to_python_osc_server():
     poses = [make_pose(random_rotations(rng, 0.3)) for _ in range(8)]
     stop = threading.Event()
 
-    def feed():  # the pipeline thread: 20 Hz
-        seq, t0 = 0, time.perf_counter()
-        while not stop.is_set() and seq < 80:
+    def feed():  # the pipeline thread, in lock-step with the receiver: one pose, then its bones
+        for seq in range(40):
+            n = len(received)
             empty = np.zeros((0, 3), np.float32)
             hub.publish(FrameResult("demo", seq, seq / 20, empty, None, None, poses[seq % 8], {}, "tracking"))
-            seq += 1
-            time.sleep(max(0.0, t0 + seq / 20 - time.perf_counter()))
+            deadline = time.monotonic() + 10
+            while len(received) < n + len(BONE_MAP) and time.monotonic() < deadline and not stop.is_set():
+                time.sleep(0.001)
 
-    start = time.perf_counter()
     feeder = threading.Thread(target=feed, daemon=True)
     feeder.start()
     try:
-        deadline = start + 3.0
-        while time.perf_counter() < deadline and len({n for _, n in received}) < 15:
-            time.sleep(0.05)
-        time.sleep(1.0)  # a second of stream to measure the rate
+        feeder.join(60)
     finally:
         stop.set()
         feeder.join(2)
@@ -190,13 +187,11 @@ def test_live_stream_to_python_osc_server():
         server.shutdown()
         server.server_close()
 
-    names = {n for t, n in received if t < start + 3.0}
-    assert len(names) >= 15, f"only {sorted(names)} within 3 s"
-    # frame rate: one Hips per frame
+    names = {n for _, n in received}
+    assert names == set(BONE_MAP.values()), f"bones missing: {set(BONE_MAP.values()) - names}"
+    # counted, not timed: one Hips per pose sent, every pose sent (the sender never had two waiting)
     hips = [t for t, n in received if n == "Hips"]
-    rate = (len(hips) - 1) / (hips[-1] - hips[0])
-    print(f"VMC from a 20 Hz hub: {len(names)} bones within 3 s, Hips at {rate:.1f} Hz")
-    assert 16 <= rate <= 24, f"Hips at {rate:.1f} Hz"
+    assert len(hips) == sender.sent_frames == 40 and sender.dropped == 0
     assert server.datagrams
     for _, d in server.datagrams:
         assert len(d) < 1500
@@ -207,18 +202,39 @@ def test_live_stream_to_python_osc_server():
     assert sender.errors == 0
 
 
-def test_offer_never_blocks_when_receiver_is_absent():
-    sender = VmcSender("127.0.0.1", 9)  # discard port, usually closed: ICMP errors are counted
+def test_offer_never_blocks_while_the_sender_is_stuck():
+    """The pipeline thread's offer only swaps the mailbox: with the sender thread stuck in sendto,
+    199 more offers return at once and the mailbox keeps the newest (198 replaced, counted)."""
+
+    class StuckSocket:
+        def __init__(self):
+            self.entered, self.release = threading.Event(), threading.Event()
+
+        def sendto(self, data, address):
+            self.entered.set()
+            self.release.wait(10)
+            return len(data)
+
+        def close(self):
+            pass
+
+    sender = VmcSender("127.0.0.1", 9)
+    sender._sock.close()
+    sender._sock = stuck = StuckSocket()
     sender.start()
     pose = make_pose(bandai_tpose_rotations())
     empty = np.zeros((0, 3), np.float32)
-    t0 = time.perf_counter()
-    for i in range(200):
-        sender.offer(FrameResult("demo", i, i / 20, empty, None, None, pose, {}, "tracking"))
-    elapsed = time.perf_counter() - t0
+    sender.offer(FrameResult("demo", 0, 0.0, empty, None, None, pose, {}, "tracking"))
+    assert stuck.entered.wait(5)
+    offers = threading.Thread(target=lambda: [
+        sender.offer(FrameResult("demo", i, i / 20, empty, None, None, pose, {}, "tracking")) for i in range(1, 200)])
+    offers.start()
+    offers.join(10)
+    assert not offers.is_alive(), "offer() waited for the stuck sender"
+    assert sender.dropped == 198 and sender.sent_frames == 0
+    assert sender._mailbox.get(timeout=0).seq == 199  # the newest waits
+    stuck.release.set()
     sender.close()
-    assert elapsed < 0.2, f"200 offers took {elapsed:.3f} s"
-    assert sender.sent_frames + sender.dropped >= 199
 
 
 def test_follows_one_sensor_at_a_time():

@@ -8,7 +8,6 @@ import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
 const MOVC_HEADER = 96;
 const FLAG_CALIBRATED = 1, FLAG_MASK = 2, FLAG_JOINTS = 8;
-const FK_TOLERANCE_M = 0.02;
 const SILENT_AFTER_S = 3;
 const COLORS = {
   raw: new THREE.Color(0x8a9099), person: new THREE.Color(0xff8c2a), bone: new THREE.Color(0x5fe0d0),
@@ -18,15 +17,13 @@ const COLORS = {
 const stats = {
   frames: 0, points: 0, fps: 0, connected: false, poses: 0, posesPerSecond: 0, person: 0,
   latencyMs: null, dropped: null, skipped: 0, sensor: null, state: null, calibrated: null,
-  poseConnected: false, lastError: null, renders: 0, fkErrorM: null, skeletonFrom: 'pose stream',
+  poseConnected: false, lastError: null, renders: 0,
 };
 window.movinViewer = { stats };
 
 let dirty = true, lastRender = 0; // render only when something changed
 let cameraFramed = false, lastSeq = null, lastFrameAt = 0, lastPoseAt = 0;
 const frameTimes = [], poseTimes = [], latencies = [];
-const serverJoints = new Map(); // seq -> Float32Array (J * 3): the server's FK of that frame's pose
-let fkMismatches = 0;
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
@@ -217,62 +214,13 @@ function setSkeleton(msg) {
   skeletonGroup.visible = false;
 }
 
-const _q = [], _p = [];
-function forwardKinematics(parents, rootPosition, rotations, offsets) {
-  // world positions (J) of a pose: local rotations (x, y, z, w), offsets in the parent's frame
-  const J = parents.length;
-  for (let j = 0; j < J; j++) {
-    _q[j] = _q[j] || new THREE.Quaternion();
-    _p[j] = _p[j] || new THREE.Vector3();
-    const r = rotations[j];
-    const lq = new THREE.Quaternion(r[0], r[1], r[2], r[3]);
-    const p = parents[j];
-    if (p < 0) {
-      _q[j].copy(lq);
-      _p[j].set(rootPosition[0], rootPosition[1], rootPosition[2]);
-    } else {
-      const o = offsets[j];
-      _p[j].set(o[0], o[1], o[2]).applyQuaternion(_q[p]).add(_p[p]);
-      _q[j].copy(_q[p]).multiply(lq);
-    }
-  }
-  return _p.slice(0, J);
-}
-
-const fkBySeq = new Map(); // seq -> Float32Array (J * 3): this page's FK of that frame's pose
+// The skeleton is drawn from the joints the server sends with each frame (the points feed, bit 3):
+// the pose's world positions as the server computed them. The pose stream gives the contacts.
 let lastContacts = [0, 0];
-
-function remember(map, seq, value) {
-  map.set(seq, value);
-  if (map.size > 40) map.delete(map.keys().next().value);
-}
-
-function crossCheck(seq) {
-  // The page's forward kinematics (docs/protocol.md) against the server's joints of the same frame.
-  const mine = fkBySeq.get(seq), server = serverJoints.get(seq);
-  if (!mine || !server || mine.length !== server.length) return;
-  fkBySeq.delete(seq);
-  let worst = 0;
-  for (let i = 0; i < mine.length; i += 3) {
-    worst = Math.max(worst, Math.hypot(mine[i] - server[i], mine[i + 1] - server[i + 1], mine[i + 2] - server[i + 2]));
-  }
-  stats.fkErrorM = worst;
-  const was = fkMismatches >= 5;
-  fkMismatches = worst > FK_TOLERANCE_M ? Math.min(fkMismatches + 1, 50) : Math.max(fkMismatches - 5, 0);
-  if (fkMismatches >= 5 && !was) {
-    log(`the pose stream's forward kinematics misses the server's joints by ${(100 * worst).toFixed(0)} cm ` +
-      "(its root_position does not follow docs/protocol.md): drawing the server's joint positions", 'error');
-  }
-  stats.skeletonFrom = fkMismatches >= 5 ? 'server joints' : 'pose stream';
-}
 
 function showPose(msg) {
   if (!skel || msg.rotations.length !== skel.parents.length) return;
-  const pos = forwardKinematics(skel.parents, msg.root_position, msg.rotations, msg.offsets);
-  remember(fkBySeq, msg.seq, Float32Array.from(pos.flatMap((p) => [p.x, p.y, p.z])));
   lastContacts = [msg.contacts[0] > 0.5, msg.contacts[1] > 0.5];
-  crossCheck(msg.seq);
-  if (stats.skeletonFrom === 'pose stream') drawSkeleton(pos, lastContacts);
 }
 
 const _v = [];
@@ -350,10 +298,7 @@ function showPoints(buf) {
     let at = MOVC_HEADER + 12 * n + (mask ? n : 0);
     at += (4 - (at % 4)) % 4;
     const J = view.getUint32(at, true);
-    const joints = new Float32Array(buf.slice(at + 4, at + 4 + 12 * J));
-    remember(serverJoints, seq, joints);
-    crossCheck(seq);
-    if (stats.skeletonFrom === 'server joints') drawServerJoints(joints);
+    drawServerJoints(new Float32Array(buf.slice(at + 4, at + 4 + 12 * J)));
   }
 
   if (rawBuf.length < 3 * n) { rawBuf = new Float32Array(3 * n); personBuf = new Float32Array(3 * n); }
