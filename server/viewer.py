@@ -23,8 +23,8 @@ Point feed: one binary WebSocket message per processed frame, little-endian (``e
 | next 4-aligned | 4 + 12 J | u32 J, J x 3 f32 | the pose's world joint positions, the server's FK (flag bit 3) |
 
 An uncalibrated sensor's matrix is ``calibration.store.default_transform()`` (level, at the origin),
-so the raw cloud still shows upright. The joints let the page check its own forward kinematics of
-the pose stream against the server's (docs/viewer.md). Query parameters: ``max_points`` (default 20000; beyond it
+so the raw cloud still shows upright. The joints are what the page draws the skeleton from (it
+runs no kinematics of its own, docs/viewer.md). Query parameters: ``max_points`` (default 20000; beyond it
 the background is thinned evenly, person points are always kept) and ``every`` (send every k-th
 frame, default 1). Text messages on the same socket are JSON: ``{"type": "hello", ...}`` first,
 ``{"type": "error", "message": ...}`` on a bad request. A slow page drops frames (two queued at
