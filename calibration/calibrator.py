@@ -10,15 +10,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from calibration.background import BeamBackground, VoxelBackground
 from calibration.errors import CalibrationError
-from calibration.ground import estimate_ground
-from calibration.segment import Segmenter
-from calibration.store import Calibration
+
+if TYPE_CHECKING:  # the store, the fits and the segmenter load Open3D: when first used, not at import
+    from calibration.store import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +37,7 @@ class Calibrator:
 
     def load(self, sensor: str) -> Calibration | None:
         """The stored calibration of ``sensor``, or None (missing or unreadable: logged)."""
+        from calibration.store import Calibration
 
         path = self.path(sensor)
         if not path.exists():
@@ -67,6 +67,8 @@ class Calibrator:
         so parameters that load but cannot run (wrong types, absurd sizes) are refused here, with a
         422, rather than failing on every live frame.
         """
+        from calibration.segment import Segmenter
+        from calibration.store import Calibration
 
         try:
             calibration = dataclasses.replace(Calibration.from_dict(document), sensor_id=sensor)
@@ -91,6 +93,9 @@ class Calibrator:
             background: bool = False, kind: str = "beam", **params: Any) -> Calibration:
         """A new calibration from ``frames`` (each (N, 3) sensor points), saved; ``base`` keeps what
         is not refitted (the ground when only the background is captured, and vice versa)."""
+        from calibration.background import BeamBackground, VoxelBackground
+        from calibration.ground import estimate_ground
+        from calibration.store import Calibration
 
         unknown = set(params) - set(GROUND_PARAMS)
         if unknown:

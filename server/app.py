@@ -35,7 +35,6 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
-from calibration.calibrator import Calibrator
 from server import ingest, stream
 from server.auth import authorize_websocket, require_token
 from server.errors import Conflict, Failed, NotFound
@@ -65,6 +64,8 @@ class Server:
         self.settings = settings
         self.hub = Hub()
         self.metrics = Metrics()
+        from calibration.calibrator import Calibrator
+
         self.calibrator = Calibrator(settings.calibration_dir)
         self.encode_cache = stream.EncodeCache()
         self.started = time.time()

@@ -26,16 +26,18 @@ import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from calibration.calibrator import Calibrator
-from calibration.store import Calibration
 from server.hub import Hub
 from server.metrics import Metrics, labels
 from server.queues import DropQueue
 from tracker import LiveTracker
+
+if TYPE_CHECKING:  # both load Open3D; the app imports them when it first needs them
+    from calibration.calibrator import Calibrator
+    from calibration.store import Calibration
 
 log = logging.getLogger(__name__)
 

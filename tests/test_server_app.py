@@ -192,18 +192,24 @@ class RateWatch:
         assert _sensor(self.srv, "good")["frames_dropped"] == self.dropped0
 
 
-@pytest.mark.slow
-def test_good_keeps_its_rate_while_others_misbehave(live, sc):
-    """Timed, so slow (CI runs it): a client that never reads and a flooding driver at once, while
-    'good' keeps 20 Hz with no drops."""
-    srv = live[0]
-    watch = RateWatch(live)
+def _never_reading_pose_client(srv) -> socket.socket:
+    """A pose client of 'good' with a tiny receive buffer that will never read."""
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     sock.connect(("127.0.0.1", srv.port))
     key = base64.b64encode(os.urandom(16)).decode()
     sock.sendall((f"GET /ws/pose/good HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                   f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    return sock
+
+
+@pytest.mark.slow
+def test_good_keeps_its_rate_while_others_misbehave(live, sc):
+    """Timed, so slow (CI runs it): a client that never reads and a flooding driver at once, while
+    'good' keeps 20 Hz with no drops."""
+    srv = live[0]
+    watch = RateWatch(live)
+    sock = _never_reading_pose_client(srv)
     try:
         with connect(f"{srv.ws_url}/ws/lidar/flood2") as ws:
             for _ in range(60):
@@ -363,12 +369,7 @@ def test_a_client_that_disconnects_mid_frame(live, sc):
 def test_a_pose_client_that_never_reads(live):
     srv = live[0]
     watch = Unharmed(live)
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect(("127.0.0.1", srv.port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall((f"GET /ws/pose/good HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    sock = _never_reading_pose_client(srv)
     try:
         time.sleep(2.0)  # ...and never reads
         clients = _sensor(srv, "good")["clients"]
