@@ -35,7 +35,7 @@ import numpy as np
 
 from model.ik import LegChain, two_bone_ik
 from model.kinematics import forward_kinematics
-from model.pose import PoseFrame
+from model.pose import PoseFrame, local_translations
 from model.rotations import quat_apply, quat_from_axis_angle, quat_inv, quat_mul
 from model.skeleton import Skeleton, bandai_skeleton, tpose_rotations
 
@@ -126,9 +126,8 @@ class PointFitBaseline:
         # pelvis at its Hips offset over a flat floor).
         t_pos, _ = forward_kinematics(sk.parents, sk.offsets, tpose_rotations(sk))
         self.ankle_height = float(np.mean([t_pos[leg.foot, 1] for leg in self.legs]))
-        l_trans = sk.offsets.copy()
-        l_trans[self.hips] = 0.0
-        p_pos, _ = forward_kinematics(sk.parents, l_trans, self.pose)
+        p_pos, _ = forward_kinematics(sk.parents, local_translations(np.zeros(3), self.pose, sk.offsets,
+                                                                     root="origin"), self.pose)
         self.hips_height = self.ankle_height - float(np.mean([p_pos[leg.foot, 1] for leg in self.legs]))
         self.stature0 = self.hips_height + float(p_pos[self.head, 1]) + HEAD_TOP
         self.reset()
@@ -172,9 +171,8 @@ class PointFitBaseline:
         offsets = self.skeleton.offsets * scale
         contacts = self._fit_feet(pts, root, rot, offsets, stature, scale)
 
-        l_trans = offsets.copy()
-        l_trans[self.hips] = root
-        positions, _ = forward_kinematics(self.skeleton.parents, l_trans, rot)
+        positions, _ = forward_kinematics(self.skeleton.parents,
+                                          local_translations(root, rot, offsets, root="origin"), rot)
         self._last = PoseFrame(root_position=root, rotations=rot, offsets=offsets, contacts=contacts,
                                positions=positions)
         return self._last
@@ -204,9 +202,7 @@ class PointFitBaseline:
         """Track both feet in the low points, reach them with leg IK (rot changes in place);
         returns the contact probabilities (2,)."""
         sk = self.skeleton
-        l_trans = offsets.copy()
-        l_trans[self.hips] = root
-        g_pos, g_rot = forward_kinematics(sk.parents, l_trans, rot)
+        g_pos, g_rot = forward_kinematics(sk.parents, local_translations(root, rot, offsets, root="origin"), rot)
         standing = np.stack([g_pos[leg.foot, [0, 2]] for leg in self.legs])  # (2, 2) under the hips
         prev = standing if self._feet is None else self._feet
         low = pts[pts[:, 1] < FOOT_BAND * stature]
@@ -250,9 +246,8 @@ class PointFitBaseline:
         if self._last is None:
             sk = self.skeleton
             root = np.array([self.sensor_xz[0], self.hips_height, self.sensor_xz[1]])
-            l_trans = sk.offsets.copy()
-            l_trans[self.hips] = root
-            positions, _ = forward_kinematics(sk.parents, l_trans, self.pose)
+            positions, _ = forward_kinematics(sk.parents, local_translations(root, self.pose, sk.offsets,
+                                                                             root="origin"), self.pose)
             return PoseFrame(root_position=root, rotations=self.pose.copy(), offsets=sk.offsets.copy(),
                              contacts=np.full(2, UNSEEN_CONTACT), positions=positions)
         last = self._last
