@@ -1,14 +1,13 @@
 """The FastAPI application: ``create_app(settings) -> FastAPI``.
 
 Routes are thin: each one validates its input (pydantic models with bounds, so malformed requests get
-4xx), then calls into ``Server`` (the live state: sessions, hub, metrics, calibrations) and maps the
-errors the lower layers raise to HTTP statuses::
+4xx), then calls into ``Server`` (the live state: sessions, hub, metrics, calibrations). The errors the
+lower layers raise become HTTP statuses here and only here, in one table (``HTTP_STATUS``)::
 
-    CalibrationError (bad document, no floor in view)    -> 422
-    SessionBusy / InvalidTransition / no frames yet       -> 409
-    unknown sensor                                        -> 404
-
-and, for every route, the domain errors of ``server.errors`` and ``server.recorder`` (``HTTP_STATUS``).
+    CalibrationError (bad document, no floor in view), RecordingError    -> 422
+    SessionBusy, InvalidTransition, server.errors.Conflict                -> 409
+    server.errors.NotFound (unknown sensor or recording)                  -> 404
+    server.errors.Failed                                                  -> 500
 
 Outputs plug into the hub: ``server.viewer``, ``server.recordings`` and ``server.vmc`` each expose
 ``install(app, hub, settings)``, called here when the module exists. ``app.state.movin`` is the
@@ -35,6 +34,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
+from calibration.errors import CalibrationError
 from server import ingest, stream
 from server.auth import authorize_websocket, require_token
 from server.errors import Conflict, Failed, NotFound
@@ -51,7 +51,10 @@ log = logging.getLogger(__name__)
 VERSION = "0.1.0"
 OUTPUT_MODULES = ("server.viewer", "server.recordings", "server.vmc")
 
-HTTP_STATUS: dict[type[Exception], int] = {NotFound: 404, Conflict: 409, RecordingError: 422, Failed: 500}
+HTTP_STATUS: dict[type[Exception], int] = {
+    NotFound: 404, Conflict: 409, SessionBusy: 409, InvalidTransition: 409,
+    CalibrationError: 422, RecordingError: 422, Failed: 500,
+}
 
 EstimatorFactory = Callable[[], tuple[Estimator, PoseFilter | None]]  # () -> (estimator, ik or None)
 
@@ -269,10 +272,6 @@ def _summary(server: Server, sensor: str, calibration: Any) -> dict[str, Any]:
     return out
 
 
-def _calibration_error(e: Exception) -> HTTPException:
-    return HTTPException(422, str(e))
-
-
 # --- the app -------------------------------------------------------------------------------------
 
 def create_app(settings: Settings | None = None, *, estimator_factory: EstimatorFactory | None = None,
@@ -386,18 +385,13 @@ def _api(server: Server) -> APIRouter:
                 dependencies=[Depends(require_token)],
                 responses={409: {"description": "Capture running"}, 422: {"description": "Invalid document"}})
     def put_calibration(sensor: str = SensorName, document: dict[str, Any] = Body(...)) -> dict[str, Any]:
-        from calibration.errors import CalibrationError
-
-        try:
-            calibration = server.calibrator.from_document(sensor, document)
-        except CalibrationError as e:
-            raise _calibration_error(e) from None
+        calibration = server.calibrator.from_document(sensor, document)
         session = server.session(sensor)
         if session is not None:
             _busy_guard(session)
         server.calibrator.save(sensor, calibration)
         if session is not None:
-            _apply(session, calibration)
+            session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
 
     @router.delete("/sensors/{sensor}/calibration", status_code=204, tags=["calibration"],
@@ -410,7 +404,7 @@ def _api(server: Server) -> APIRouter:
         existed = server.calibrator.delete(sensor)
         if session is not None:
             existed = existed or session.calibration is not None
-            _apply(session, None)
+            session.set_calibration(None)
         if not existed:
             raise HTTPException(404, f"sensor {sensor!r} has no calibration")
 
@@ -421,20 +415,15 @@ def _api(server: Server) -> APIRouter:
     async def estimate_ground(
         sensor: str = SensorName, request: GroundRequest = Body(default_factory=_defaults(GroundRequest)),
     ) -> dict[str, Any]:
-        from calibration.errors import CalibrationError
-
         session = get_session(sensor)
         frames = session.recent_frames(request.frames)
         if not frames:
             raise HTTPException(409, f"sensor {sensor!r} has sent no frames yet")
         _busy_guard(session)
         params = request.model_dump(exclude={"frames"})
-        try:
-            calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
-                                                  ground=True, background=False, **params)
-        except CalibrationError as e:
-            raise _calibration_error(e) from None
-        _apply(session, calibration)
+        calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
+                                              ground=True, background=False, **params)
+        session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
 
     @router.post("/sensors/{sensor}/calibration/background", tags=["calibration"],
@@ -447,11 +436,8 @@ def _api(server: Server) -> APIRouter:
     async def capture_background(sensor: str = SensorName,
                                  request: BackgroundRequest = Body(default_factory=_defaults(BackgroundRequest))):
         session = get_session(sensor)
-        try:
-            job = session.start_capture(request.frames, ground=request.ground, background=True,
-                                        params={"kind": request.kind})
-        except (SessionBusy, InvalidTransition) as e:
-            raise HTTPException(409, str(e)) from None
+        job = session.start_capture(request.frames, ground=request.ground, background=True,
+                                    params={"kind": request.kind})
         if request.wait:
             deadline = time.monotonic() + request.timeout_s
             while not job.done.is_set() and time.monotonic() < deadline:
@@ -484,12 +470,6 @@ def _busy_guard(session: Session) -> None:
     if job is not None and job.status in ("capturing", "fitting"):
         raise HTTPException(409, f"sensor {session.sensor!r}: a calibration capture ({job.id}) is running")
 
-
-def _apply(session: Session, calibration: Any) -> None:
-    try:
-        session.set_calibration(calibration)
-    except (SessionBusy, InvalidTransition) as e:
-        raise HTTPException(409, str(e)) from None
 
 
 def _websockets(app: FastAPI, server: Server) -> None:
