@@ -299,7 +299,6 @@ class UdpReceiver:
     def __init__(self, host: str = "", port: int = 0, *, timeout_s: float = 0.2, buffer_bytes: int = 1 << 22,
                  max_bytes: int = 65535, what: str = "udp") -> None:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, buffer_bytes)
         except OSError:
@@ -318,7 +317,7 @@ class UdpReceiver:
         while not self._closed.is_set():
             try:
                 data, (src, sport) = self._sock.recvfrom(self._max)[:2]
-            except (TimeoutError, socket.timeout):
+            except TimeoutError:
                 continue
             except OSError:
                 if self._closed.is_set():
