@@ -203,6 +203,7 @@ class SensorInfo(BaseModel):
     sensor: str
     state: str
     calibrated: bool
+    stale: bool = Field(False, description="The sensor sent frames, then none for more than 2 s.")
 
 
 class GroundRequest(BaseModel):

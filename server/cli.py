@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "segment": ("calibration.cli", "Segment the person in every frame of a session."),
     "dataset": ("model.cli", "Build the training cache from BVH clips."),
     "train": ("model.cli", "Train the MOVIN model."),
+    "send": ("sensors.send", "Stream a sensor or a recording to a server's ingest (docs/sensors.md)."),
     "infer": ("server.offline", "Run the live pipeline offline on a session or recording, write BVH."),
     "evaluate": ("server.offline", "Evaluate on the test split; tables like the paper's."),
     "bench": ("server.offline", "Per-stage latency percentiles of the per-frame pipeline."),

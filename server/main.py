@@ -42,7 +42,8 @@ def serve_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="movin serve", description="Run the live MOVIN server.")
     _common_args(parser)
     parser.add_argument("--source", help="none (default: sensors connect to /ws/lidar/NAME), sim:CLIP.bvh "
-                        "(the virtual LiDAR) or replay:SESSION.npz")
+                        "(the virtual LiDAR), replay:SESSION.npz or a sensor SOURCE such as ros:BAG, "
+                        "ouster:HOST (docs/sensors.md)")
     parser.add_argument("--sensor", dest="source_sensor", help="sensor name the --source feeds (default sim)")
     return parser
 

@@ -35,6 +35,12 @@ class FrameSource:
 
 
 def load_source(path: str | Path) -> FrameSource:
+    """A session file, a recording, or any SOURCE string of ``sensors`` (``ros:BAG``, ``pcd:DIR``, ...)."""
+    spec = str(path)
+    if spec.startswith("replay:"):
+        return load_source(spec.partition(":")[2])
+    if not Path(spec).exists() and ":" in spec:
+        return load_sensor_source(spec)
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such session or recording")
@@ -60,6 +66,34 @@ def load_source(path: str | Path) -> FrameSource:
             calibration = Calibration.from_dict(doc) if isinstance(doc, dict) else doc
         return FrameSource([p for _, p in items], np.array([t for t, _ in items]), 0, None, calibration)
     raise ValueError(f"{path}: unknown input type {path.suffix!r} (need a .npz session or a .mcap recording)")
+
+
+def load_sensor_source(spec: str) -> FrameSource:
+    """Every frame of a ``sensors`` SOURCE (a file; ``sim:`` plays its clip once)."""
+    from sensors import SourceError, is_source, open_source
+
+    if not is_source(spec):
+        raise FileNotFoundError(f"{spec}: no such session or recording, and not a SOURCE (docs/sensors.md)")
+    try:
+        if spec.startswith("sim:"):
+            from sensors.clock import ClockRepairedSource
+            from sensors.virtual import VirtualSource
+
+            source = ClockRepairedSource(VirtualSource(spec[4:], spec, loop=False))
+        else:
+            source = open_source(spec)
+        if source.live:
+            raise SourceError(f"{spec}: a live device; `movin infer` reads files (record it, or use movin serve)")
+        frames = list(source.frames())
+    except SourceError as e:
+        raise ValueError(str(e)) from None
+    if not frames:
+        raise ValueError(f"{spec}: no frames ({source.stats})")
+    if source.stats.malformed:
+        print(f"infer: {spec}: skipped {source.stats.malformed} malformed messages ({source.stats.notes[0]})",
+              file=sys.stderr)
+    return FrameSource([f.points for f in frames], np.array([f.timestamp for f in frames]),
+                       int(getattr(source, "empty_frames", 0) or 0), None)
 
 
 def source_calibration(src: FrameSource, calibration_path: str | Path | None):
@@ -132,9 +166,12 @@ def cmd_infer(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(
         prog="movin infer", description="Run the live pipeline on a session or recording; write BVH."
     )
-    ap.add_argument("input", help="session .npz (movin simulate) or recording .mcap")
+    ap.add_argument("input", help="session .npz (movin simulate), recording .mcap or a SOURCE such as ros:BAG "
+                    "(docs/sensors.md)")
     ap.add_argument("-o", "--out", required=True, help="output .bvh (20 Hz, centimetres, Bandai joint names)")
     ap.add_argument("--calibration", help="calibration JSON (default: from the input's empty frames or its own)")
+    ap.add_argument("--empty-frames", type=int, help="the first N frames show the empty room: calibrate from "
+                    "them and start after them (default: what the input says, 0 for sensor files)")
     ap.add_argument("--checkpoint", help="model checkpoint (default: the shipped weights)")
     ap.add_argument("--no-ik", action="store_true", help="skip the foot-contact IK")
     ap.add_argument("--no-smoothing", action="store_true", help="skip the One Euro pose filter")
@@ -146,7 +183,15 @@ def cmd_infer(argv: list[str]) -> int:
     from model.runtime import PoseEstimator
     from model.smoothing import PoseSmoother
 
-    src = load_source(args.input)
+    try:
+        src = load_source(args.input)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"movin infer: {e}", file=sys.stderr)
+        return 2
+    if args.empty_frames is not None:
+        if not 0 <= args.empty_frames < len(src.frames):
+            raise SystemExit(f"movin infer: --empty-frames {args.empty_frames} out of 0..{len(src.frames) - 1}")
+        src.empty_frames = args.empty_frames
     calibration = source_calibration(src, args.calibration)
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
     ik = None if args.no_ik else FootContactIK(est.skeleton)

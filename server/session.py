@@ -33,6 +33,8 @@ from server.pipeline import Dropout
 
 log = logging.getLogger(__name__)
 
+STALE_AFTER_S = 2.0  # a sensor that sent frames and then nothing for this long shows "stale": true
+
 
 class SessionState(str, Enum):
     UNCALIBRATED = "uncalibrated"
@@ -365,6 +367,7 @@ class Session:
 
     def describe(self) -> dict[str, Any]:
         job = self._last_job
+        age = None if self.last_frame_at is None else time.time() - self.last_frame_at
         return {
             "sensor": self.sensor, "state": self.machine.state.value,
             "calibrated": self.pipeline.calibration is not None, "source": self.source,
@@ -372,6 +375,7 @@ class Session:
             "frames_dropped": self.frames_dropped, "frames_rejected": self.frames_rejected,
             "poses": self.poses, "fps": round(self.fps(), 2),
             "queue_depth": self.queue_depth(), "clients": self.hub.subscribers(self.sensor),
-            "last_frame_age_s": None if self.last_frame_at is None else round(time.time() - self.last_frame_at, 3),
+            "last_frame_age_s": None if age is None else round(age, 3),
+            "stale": age is not None and age > STALE_AFTER_S,
             "capture": None if job is None else job.describe(),
         }

@@ -34,7 +34,7 @@ def valid_sensor_name(name: str) -> bool:
 class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
-    source: str = "none"  # "none" | "sim:CLIP.bvh" | "replay:SESSION.npz"
+    source: str = "none"  # "none" | "sim:CLIP.bvh" | "replay:SESSION.npz" | a sensors SOURCE ("ros:BAG", ...)
     source_sensor: str = "sim"  # the sensor name a --source feeds
     checkpoint: str | None = None  # None: the shipped weights
     data_dir: Path = dataclasses.field(default_factory=default_data_dir)
@@ -61,8 +61,9 @@ class Settings:
             raise ValueError(f"Settings: port must be 0..65535, got {self.port}")
         if not valid_sensor_name(self.source_sensor):
             raise ValueError(f"Settings: source_sensor {self.source_sensor!r} does not match {SENSOR_NAME}")
-        if not (self.source == "none" or self.source.startswith(("sim:", "replay:"))):
-            raise ValueError(f"Settings: source must be none, sim:CLIP.bvh or replay:FILE, got {self.source!r}")
+        if not (self.source == "none" or self.source.startswith(("sim:", "replay:")) or _is_sensor_source(self.source)):
+            raise ValueError(f"Settings: source must be none, sim:CLIP.bvh, replay:FILE or a sensor SOURCE "
+                             f"(docs/sensors.md), got {self.source!r}")
         for name in ("max_message_bytes", "max_points", "ingest_burst", "session_queue", "client_queue",
                      "recent_frames", "lost_after", "torch_threads", "max_sensors"):
             if getattr(self, name) < 1:
@@ -86,6 +87,12 @@ class Settings:
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)
+
+
+def _is_sensor_source(spec: str) -> bool:
+    from sensors.registry import is_source
+
+    return is_source(spec)
 
 
 def parse_host_port(text: str, *, default_port: int) -> tuple[str, int]:

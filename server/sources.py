@@ -7,7 +7,9 @@
   prefix (what ``movin demo`` runs with the bundled clip);
 - ``replay:SESSION.npz``: a ``movin simulate`` session file (docs/session-format.md) at its own
   frame timing, looped; ``replay:RECORDING.mcap``: a recording's raw frames (``server.recorder``),
-  with the calibration recorded with them.
+  with the calibration recorded with them;
+- any other SOURCE string of ``sensors`` (``ros:BAG``, ``pcd:FOLDER``, ``ouster:HOST``, ...; see
+  docs/sensors.md): its frames, files at their own timing and looped, devices as they arrive.
 
 A source with an empty-room prefix calibrates its sensor from it (ground and background) when the
 sensor has no calibration yet, or always with ``auto_calibrate="always"`` (the demo). Frames carry
@@ -158,7 +160,8 @@ def make_source(spec: str, sensor: str, *, auto_calibrate: str = "if-needed") ->
         return None
     kind, _, arg = spec.partition(":")
     if not arg:
-        raise SourceError(f"--source {spec!r}: expected none, sim:CLIP.bvh or replay:FILE")
+        raise SourceError(f"--source {spec!r}: expected none, sim:CLIP.bvh, replay:FILE or a sensor "
+                          "SOURCE (docs/sensors.md)")
     if kind == "sim":
         if not Path(arg).is_file():
             raise SourceError(f"--source {spec!r}: no such BVH file {arg!r}")
@@ -173,8 +176,41 @@ def make_source(spec: str, sensor: str, *, auto_calibrate: str = "if-needed") ->
             return PacedSource(sensor, spec, frames, empty_frames=empty, auto_calibrate=auto_calibrate,
                                calibration=document)
     else:
-        raise SourceError(f"--source {spec!r}: unknown kind {kind!r} (expected none, sim or replay)")
+        frames, empty = sensor_frames(spec)
     return PacedSource(sensor, spec, frames, empty_frames=empty, auto_calibrate=auto_calibrate)
+
+
+def sensor_frames(spec: str) -> tuple[Callable[[], Frames], int]:
+    """A ``sensors`` SOURCE (opened now, so a bad one fails at start-up): files paced by their
+    timestamps and opened again at their end (a loop), devices unpaced (they pace themselves)."""
+    from sensors import SourceError as SensorSourceError
+    from sensors import open_source
+
+    try:
+        first = open_source(spec)
+    except SensorSourceError as e:
+        raise SourceError(f"--source {e}") from None
+
+    def frames() -> Frames:
+        source = first
+        while True:
+            previous = None
+            for frame in source.frames():
+                if source.live:
+                    yield 0.0, frame.points
+                    continue
+                if previous is not None:
+                    yield float(np.clip(frame.timestamp - previous[0], 0.0, 1.0)), previous[1]
+                previous = (frame.timestamp, frame.points)
+            source.close()
+            if previous is not None:
+                yield 1.0 / (source.rate_hz or RATE_HZ), previous[1]
+            if source.live or previous is None:  # a device that stopped, or a file with no frame
+                log.warning("source %s ended (%s)", spec, source.stats)
+                return
+            source = open_source(spec)
+
+    return frames, int(getattr(first, "empty_frames", 0) or 0)
 
 
 def _replay_recording(path: str) -> tuple[Callable[[], Frames], int, dict | None]:

@@ -549,10 +549,11 @@ async function refreshSensors() {
 
 function showSensorInfo(info) {
   const badge = $('state');
-  const state = info ? info.state : 'offline';
+  const state = info ? (info.stale ? 'stale' : info.state) : 'offline';
   stats.state = state;
-  badge.textContent = { lost: 'no person in view', uncalibrated: 'not calibrated' }[state] || state;
-  badge.className = `badge ${state}`;
+  badge.textContent = { lost: 'no person in view', uncalibrated: 'not calibrated',
+    stale: info && `no frames for ${Math.round(info.last_frame_age_s)} s` }[state] || state;
+  badge.className = `badge ${state === 'stale' ? 'offline' : state}`;
   const source = info && info.source ? info.source.split('/').pop() : '';
   $('source').textContent = source ? `via ${source}` : '';
   $('source').title = info && info.source ? info.source : '';

@@ -1,0 +1,112 @@
+"""``realsense:[SERIAL|FILE.bag]``: an Intel RealSense depth camera, live or recorded, via ``pyrealsense2``.
+
+``realsense:`` opens the first camera, ``realsense:SERIAL`` the one with that serial number,
+``realsense:FILE.bag`` a recording made by the RealSense Viewer or ``rs-record`` (played as fast as
+it is read, its own timestamps kept). Each depth frame becomes points with the stream's own
+intrinsics (pinhole: ``x = (u - ppx) / fx * z``, ``y = (v - ppy) / fy * z``; the D400 depth stream
+is undistorted), in metres through the device's depth scale, then turned from the camera's optical
+frame (z forward, x right, y down) to the sensor frame (x forward, y left, z up). Pixels without
+depth (0) or beyond ``MAX_RANGE_M`` are dropped; every ``stride``-th pixel of each row and column
+is used, so a frame stays under ``MAX_POINTS`` (a 848 x 480 stream would be 407,040 points).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from sensors.base import SensorFrame, SourceError, SourceStats
+from sensors.registry import require, skip_malformed
+
+EXTRA = "realsense"
+MAX_POINTS = 50_000
+MAX_RANGE_M = 8.0
+WAIT_MS = 2000
+
+
+def stride_for(width: int, height: int, max_points: int = MAX_POINTS) -> int:
+    """The smallest pixel stride that keeps a (height, width) image under ``max_points`` points."""
+    return max(1, math.ceil(math.sqrt(width * height / max_points)))
+
+
+def depth_to_points(depth: np.ndarray, depth_scale: float, fx: float, fy: float, ppx: float, ppy: float, *,
+                    stride: int = 1, max_range: float = MAX_RANGE_M) -> np.ndarray:
+    """(H, W) uint16 depth image -> (N, 3) float32 points, x forward y left z up, metres."""
+    if depth.ndim != 2:
+        raise ValueError(f"depth image must be (H, W), got shape {depth.shape}")
+    v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]  # (h, w) pixel rows, columns
+    z = depth[::stride, ::stride].astype(np.float32) * np.float32(depth_scale)  # (h, w) metres along the axis
+    keep = (z > 0) & (z <= max_range)
+    z, u, v = z[keep], u[keep].astype(np.float32), v[keep].astype(np.float32)
+    x_right = (u - np.float32(ppx)) / np.float32(fx) * z
+    y_down = (v - np.float32(ppy)) / np.float32(fy) * z
+    return np.stack([z, -x_right, -y_down], axis=1).astype(np.float32)  # (N, 3)
+
+
+class RealSenseSource:
+    def __init__(self, arg: str, name: str) -> None:
+        self.name = name
+        self.rs = rs = require("pyrealsense2", name, EXTRA)
+        self.file = arg if arg.endswith(".bag") else None
+        self.live = self.file is None
+        self.stats = SourceStats()
+        config = rs.config()
+        if self.file is not None:
+            if not Path(self.file).is_file():
+                raise SourceError(f"{name}: no such recording {self.file!r}")
+            config.enable_device_from_file(self.file, repeat_playback=False)
+        elif arg:
+            config.enable_device(arg)
+        config.enable_stream(rs.stream.depth)
+        self.pipeline = rs.pipeline()
+        try:
+            profile = self.pipeline.start(config)
+        except RuntimeError as e:
+            what = f"recording {self.file!r}" if self.file else (f"camera {arg!r}" if arg else "a camera")
+            raise SourceError(f"{name}: cannot open {what}: {e}") from None
+        device = profile.get_device()
+        if self.file is not None:
+            device.as_playback().set_real_time(False)  # as fast as it is read; its timestamps pace it
+        self.depth_scale = float(device.first_depth_sensor().get_depth_scale())
+        stream = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        self.intrinsics = stream.get_intrinsics()
+        self.rate_hz = float(stream.fps() or 30)
+        self.stride = stride_for(self.intrinsics.width, self.intrinsics.height)
+        self._closed = False
+
+    def frames(self) -> Iterator[SensorFrame]:
+        i = self.intrinsics
+        while not self._closed:
+            ok, frames = self.pipeline.try_wait_for_frames(WAIT_MS)
+            if not ok:
+                if self.file is not None:
+                    return  # the recording ended
+                continue
+            self.stats.packets += 1
+            depth = frames.get_depth_frame()
+            if not depth:
+                skip_malformed(self.stats, "a frameset without a depth frame")
+                continue
+            try:
+                image = np.asanyarray(depth.get_data())
+                points = depth_to_points(image, self.depth_scale, i.fx, i.fy, i.ppx, i.ppy, stride=self.stride)
+            except ValueError as e:
+                skip_malformed(self.stats, str(e))
+                continue
+            self.stats.frames += 1
+            yield SensorFrame(points, depth.get_timestamp() * 1e-3)  # the device's clock, ms -> s
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self.pipeline.stop()
+            except RuntimeError:
+                pass
+
+
+def open(arg: str, name: str) -> RealSenseSource:  # noqa: A001 - the registry's entry point
+    return RealSenseSource(arg, name)

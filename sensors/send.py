@@ -1,0 +1,339 @@
+"""``movin send SOURCE --to ws://HOST:PORT --sensor NAME [--token T]``: a sensor driver for a remote server.
+
+Run on the machine the sensor is plugged into. It opens SOURCE (``sensors.open_source``), streams
+each frame to the server's ingest ``/ws/lidar/NAME`` as one binary ``MOVL`` message
+(docs/protocol.md; the encoder is ``server.protocol.encode_lidar_frame``, which imports no
+FastAPI) and prints a rate line every ``--report`` seconds: frames/s, points/frame, dropped.
+
+- Files (and the simulator) are paced by their own timestamps and stamped with this machine's
+  clock when sent, as a live driver would stamp them; devices are sent as they arrive, with the
+  device's (repaired) timestamps.
+- The source is read on its own thread into a queue of ``QUEUE_FRAMES`` that drops the oldest:
+  when the network or the server is slower than the sensor, frames are dropped and counted,
+  never delayed.
+- When the server goes away (restart, network drop), ``send`` reconnects by itself with
+  exponential backoff (``BACKOFF_S`` doubling to ``MAX_BACKOFF_S``); frames meanwhile are dropped.
+- A wrong or missing token (the server's ``MOVIN_TOKEN``; WebSocket close 1008) ends it at once
+  with a message saying so, exit status 3; a sensor name the server refuses (fed by the server's
+  own source, or taken over by another driver; close 4409) ends it with status 4.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from urllib.parse import quote
+
+import numpy as np
+
+from sensors.base import SourceError
+
+QUEUE_FRAMES = 2
+BACKOFF_S = 0.25
+MAX_BACKOFF_S = 8.0
+CLOSE_POLICY = 1008  # server.auth: missing or wrong token
+CLOSE_SUPERSEDED = 4409  # server.ingest: the sensor is fed by someone else
+EXIT_TOKEN = 3
+EXIT_REFUSED = 4
+
+
+@dataclass
+class SendStats:
+    sent: int = 0
+    points: int = 0  # points sent, for points/frame
+    dropped: int = 0  # frames read from the source but never sent (queue full, no connection)
+    reconnects: int = 0
+    server_errors: int = 0  # error messages the server answered with
+
+
+class DropOldest:
+    """A small frame queue between the source thread and the sender; ``put`` never blocks."""
+
+    def __init__(self, size: int) -> None:
+        self._items: deque = deque()
+        self._size = size
+        self._cond = threading.Condition()
+        self.dropped = 0
+        self.closed = False
+
+    def put(self, item) -> None:
+        with self._cond:
+            if len(self._items) >= self._size:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cond.notify()
+
+    def get(self, timeout: float):
+        """The oldest item, or None after ``timeout`` s (or when closed and empty)."""
+        with self._cond:
+            if not self._items and not self.closed:
+                self._cond.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def clear(self) -> int:
+        with self._cond:
+            n = len(self._items)
+            self._items.clear()
+            self.dropped += n
+            return n
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+    def drained(self) -> bool:
+        with self._cond:
+            return self.closed and not self._items
+
+
+class Refused(Exception):
+    """The server will not take this driver's frames; retrying cannot help."""
+
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.exit_code = code
+
+
+class Sender:
+    def __init__(self, source, url: str, sensor: str, *, token: str | None = None, max_frames: int = 0,
+                 report_s: float = 5.0, print_fn: Callable[[str], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.source = source
+        self.endpoint = ingest_url(url, sensor)
+        self.sensor = sensor
+        self.token = token
+        self.max_frames = int(max_frames)
+        self.report_s = float(report_s)
+        self.print = print_fn or (lambda line: print(line, flush=True))
+        self.clock = clock
+        self.stats = SendStats()
+        self.queue = DropOldest(QUEUE_FRAMES)
+        self._stop = threading.Event()
+        self._reader_error: BaseException | None = None
+        self._connected = False
+        self._window = (clock(), 0, 0)  # (since, sent, points) of the current rate line
+
+    # --- the source thread ------------------------------------------------------------------
+
+    def _read(self) -> None:
+        try:
+            due = None
+            previous = None
+            for frame in self.source.frames():
+                if self._stop.is_set():
+                    return
+                if self.source.live:
+                    stamp = frame.timestamp
+                else:  # a file: at its own pace, stamped with this machine's clock
+                    now = time.perf_counter()
+                    if previous is not None:
+                        due += float(np.clip(frame.timestamp - previous, 0.0, 1.0))
+                        if due > now and self._stop.wait(due - now):
+                            return
+                        if time.perf_counter() - due > 1.0:  # stalled: restart the schedule, no burst
+                            due = time.perf_counter()
+                    else:
+                        due = now
+                    previous = frame.timestamp
+                    stamp = time.time()
+                if not self._connected:
+                    self.stats.dropped += 1  # no server: the frame is lost, not delayed
+                    continue
+                self.queue.put((stamp, frame.points))
+        except BaseException as e:  # noqa: BLE001 - reported by the main loop, which then ends
+            self._reader_error = e
+        finally:
+            self.queue.close()
+
+    # --- the connection ---------------------------------------------------------------------
+
+    def run(self) -> int:
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
+        from websockets.sync.client import connect
+
+        reader = threading.Thread(target=self._read, name="send-source", daemon=True)
+        reader.start()
+        backoff = BACKOFF_S
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
+        self.print(f"send: {self.source.name} -> {self.endpoint}")
+        try:
+            while not self._done():
+                try:
+                    ws = connect(self.endpoint, additional_headers=headers, open_timeout=5, close_timeout=2,
+                                 max_size=2 ** 20, compression=None)
+                except InvalidURI as e:
+                    raise Refused(f"movin send: bad --to URL: {e}", 2) from None
+                except InvalidStatus as e:
+                    status = e.response.status_code
+                    if status in (401, 403):
+                        raise Refused(self._token_message(), EXIT_TOKEN) from None
+                    self._wait_retry(f"the server answered HTTP {status}", backoff)
+                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                    continue
+                except (OSError, InvalidHandshake, TimeoutError) as e:
+                    self._wait_retry(f"cannot reach the server ({type(e).__name__}: {e})", backoff)
+                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                    continue
+                if self.stats.reconnects or self.stats.sent:
+                    self.print(f"send: connected again to {self.endpoint}")
+                backoff = BACKOFF_S
+                try:
+                    with ws:
+                        self._connected = True
+                        self._stream(ws)
+                except ConnectionClosed as e:
+                    self._connected = False
+                    self.queue.clear()
+                    code = e.rcvd.code if e.rcvd is not None else None
+                    if code == CLOSE_POLICY:
+                        raise Refused(self._token_message(), EXIT_TOKEN) from None
+                    if code == CLOSE_SUPERSEDED:
+                        reason = self._last_error or (e.rcvd.reason if e.rcvd else "")
+                        raise Refused(f"movin send: the server refused sensor {self.sensor!r}: {reason}",
+                                      EXIT_REFUSED) from None
+                    if self._done():
+                        break
+                    self.stats.reconnects += 1
+                    self._wait_retry(f"connection lost (close {code})", backoff)
+                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                finally:
+                    self._connected = False
+        except Refused as e:
+            self.print(str(e))
+            return e.exit_code
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self._stop.set()
+            self.source.close()
+            reader.join(2.0)
+            self.report(final=True)
+        if self._reader_error is not None:
+            self.print(f"movin send: the source stopped: {self._reader_error}")
+            return 1
+        return 0
+
+    _last_error: str | None = None
+
+    def _stream(self, ws) -> None:
+        from server.protocol import encode_lidar_frame
+
+        last_report = self.clock()
+        while not self._done():
+            item = self.queue.get(0.2)
+            if item is not None:
+                stamp, points = item
+                ws.send(encode_lidar_frame(stamp, points))
+                self.stats.sent += 1
+                self.stats.points += len(points)
+            self._drain_errors(ws)
+            now = self.clock()
+            if now - last_report >= self.report_s:
+                last_report = now
+                self.report()
+        ws.close()
+
+    def _drain_errors(self, ws) -> None:
+        """Print what the server answered (errors name the frame); raises ConnectionClosed when closed."""
+        while True:
+            try:
+                message = ws.recv(timeout=0)
+            except TimeoutError:
+                return
+            self.stats.server_errors += 1
+            try:
+                text = json.loads(message).get("message", message)
+            except (ValueError, AttributeError):
+                text = message
+            self._last_error = str(text)
+            if self.stats.server_errors <= 5 or self.stats.server_errors % 100 == 0:
+                self.print(f"send: the server says: {text}")
+
+    def _wait_retry(self, why: str, delay: float) -> None:
+        self.print(f"send: {why}; retrying in {delay:.2g} s")
+        self._stop.wait(delay)
+
+    def _token_message(self) -> str:
+        given = "the token given" if self.token else "no token (the server requires one)"
+        return (f"movin send: the server at {self.endpoint} refused the connection: {given}; pass the "
+                "server's MOVIN_TOKEN with --token or the MOVIN_TOKEN variable")
+
+    def _done(self) -> bool:
+        if self._stop.is_set() or (self.max_frames and self.stats.sent >= self.max_frames):
+            return True
+        return self.queue.drained()
+
+    def report(self, final: bool = False) -> str:
+        now = self.clock()
+        since, sent0, points0 = self._window
+        sent, points = self.stats.sent - sent0, self.stats.points - points0
+        self._window = (now, self.stats.sent, self.stats.points)
+        if final:
+            sent, points = self.stats.sent, self.stats.points
+        rate = sent / (now - since) if now > since and not final else 0.0
+        dropped = self.stats.dropped + self.queue.dropped + self.source.stats.dropped
+        line = (f"send: {rate:.1f} frames/s, {points / sent if sent else 0:.0f} points/frame, {dropped} dropped "
+                f"(sent {self.stats.sent}, reconnects {self.stats.reconnects}, "
+                f"malformed {self.source.stats.malformed}, clock jumps {self.source.stats.clock_jumps})")
+        if final:
+            line = line.replace(f"{rate:.1f} frames/s, ", "done: ", 1)
+        self.print(line)
+        return line
+
+
+def ingest_url(url: str, sensor: str) -> str:
+    """``ws://HOST:PORT`` (or ``http://``) -> ``ws://HOST:PORT/ws/lidar/SENSOR``."""
+    if url.startswith("http://") or url.startswith("https://"):
+        url = "ws" + url[4:]
+    if not url.startswith(("ws://", "wss://")):
+        raise ValueError(f"--to must be ws://HOST:PORT (or wss://), got {url!r}")
+    base = url.rstrip("/")
+    if "/ws/lidar/" in base:
+        return base
+    return f"{base}/ws/lidar/{quote(sensor, safe='')}"
+
+
+def send_parser() -> argparse.ArgumentParser:
+    from sensors.registry import SCHEMES
+
+    ap = argparse.ArgumentParser(
+        prog="movin send", description="Stream a sensor (or a recording) to a MOVIN server's ingest.",
+        epilog="SOURCE: " + "; ".join(s.syntax for s in SCHEMES.values()) + " (docs/sensors.md)")
+    ap.add_argument("source", metavar="SOURCE", help="what to read, e.g. ros:run.bag, ouster:192.168.1.20, "
+                    "sim:CLIP.bvh")
+    ap.add_argument("--to", required=True, help="the server, ws://HOST:PORT")
+    ap.add_argument("--sensor", required=True, help="sensor name on the server (letters, digits, _ . -)")
+    ap.add_argument("--token", default=None, help="the server's MOVIN_TOKEN (default: $MOVIN_TOKEN)")
+    ap.add_argument("--frames", type=int, default=0, help="stop after this many frames sent (0: until the "
+                    "source ends)")
+    ap.add_argument("--report", type=float, default=5.0, help="seconds between rate lines (default 5)")
+    return ap
+
+
+def cmd_send(argv: list[str]) -> int:
+    args = send_parser().parse_args(argv)
+    from sensors.registry import open_source
+
+    token = args.token if args.token is not None else os.environ.get("MOVIN_TOKEN") or None
+    try:
+        endpoint = ingest_url(args.to, args.sensor)
+    except ValueError as e:
+        print(f"movin send: {e}", file=sys.stderr)
+        return 2
+    try:
+        source = open_source(args.source)
+    except SourceError as e:
+        print(f"movin send: {e}", file=sys.stderr)
+        return 2
+    sender = Sender(source, endpoint, args.sensor, token=token, max_frames=args.frames,
+                    report_s=max(args.report, 0.1))
+    return sender.run()
