@@ -99,7 +99,7 @@ class FolderSource:
             self.timestamps = np.arange(len(self.files), dtype=np.float64) / rate
             self.timing = f"{rate:g} Hz"
         gaps = np.diff(self.timestamps)
-        self.rate_hz = float(rate_hz or (1.0 / np.median(gaps) if len(gaps) and np.median(gaps) > 0
+        self.rate_hz = float(rate_hz or (round(1.0 / np.median(gaps), 3) if len(gaps) and np.median(gaps) > 0
                                          else DEFAULT_RATE_HZ))
         self.n_frames = len(self.files)
         self.stats = SourceStats()

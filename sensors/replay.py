@@ -48,7 +48,7 @@ class SessionSource:
             raise SourceError(f"{self.name}: inconsistent session file ({n} frames, points {self._points.shape}, "
                               f"{len(self._stamps)} timestamps)")
         gaps = np.diff(self._stamps)
-        self.rate_hz = float(1.0 / np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else 20.0
+        self.rate_hz = round(float(1.0 / np.median(gaps)), 3) if len(gaps) and np.median(gaps) > 0 else 20.0
         self.n_frames = n
         self.stats = SourceStats()
 

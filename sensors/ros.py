@@ -128,7 +128,7 @@ class BagSource:
             raise SourceError(f"{self.name}: cannot read the bag ({type(e).__name__}: {e})") from None
         self.topic = topic
         self.n_messages = int(count)
-        self.rate_hz = float((count - 1) / duration) if count > 1 and duration > 0 else 20.0
+        self.rate_hz = round((count - 1) / duration, 3) if count > 1 and duration > 0 else 20.0
 
     def _open(self):
         return self._AnyReader([self.path])
