@@ -120,12 +120,16 @@ class Sender:
         self._stop = threading.Event()
         self._reader_error: BaseException | None = None
         self._connected = False
+        self._ever_connected = threading.Event()
         self._window = (clock(), 0, 0)  # (since, sent, points) of the current rate line
 
     # --- the source thread ------------------------------------------------------------------
 
     def _read(self) -> None:
         try:
+            while not self._ever_connected.wait(0.2):  # nothing is read (or lost) before the first connection
+                if self._stop.is_set():
+                    return
             due = None
             previous = None
             for frame in self.source.frames():
@@ -189,6 +193,7 @@ class Sender:
                 try:
                     with ws:
                         self._connected = True
+                        self._ever_connected.set()
                         self._stream(ws)
                 except ConnectionClosed as e:
                     self._connected = False
@@ -208,7 +213,7 @@ class Sender:
                 finally:
                     self._connected = False
         except Refused as e:
-            self.print(str(e))
+            print(str(e), file=sys.stderr, flush=True)
             return e.exit_code
         except KeyboardInterrupt:
             pass
@@ -263,9 +268,9 @@ class Sender:
         self._stop.wait(delay)
 
     def _token_message(self) -> str:
-        given = "the token given" if self.token else "no token (the server requires one)"
-        return (f"movin send: the server at {self.endpoint} refused the connection: {given}; pass the "
-                "server's MOVIN_TOKEN with --token or the MOVIN_TOKEN variable")
+        what = "refused the token given (wrong token)" if self.token else "requires a token and none was given"
+        return (f"movin send: the server at {self.endpoint} {what}: WebSocket close 1008; pass the server's "
+                "MOVIN_TOKEN with --token T or the MOVIN_TOKEN variable")
 
     def _done(self) -> bool:
         if self._stop.is_set() or (self.max_frames and self.stats.sent >= self.max_frames):
@@ -328,6 +333,11 @@ def cmd_send(argv: list[str]) -> int:
         endpoint = ingest_url(args.to, args.sensor)
     except ValueError as e:
         print(f"movin send: {e}", file=sys.stderr)
+        return 2
+    from server.settings import SENSOR_NAME, valid_sensor_name
+
+    if not valid_sensor_name(args.sensor):
+        print(f"movin send: --sensor {args.sensor!r} does not match {SENSOR_NAME}", file=sys.stderr)
         return 2
     try:
         source = open_source(args.source)

@@ -1,0 +1,221 @@
+"""``movin send``: frames to a real server's ingest in the binary protocol; poses come back; the server
+restarts mid-stream and ``send`` resumes by itself; a wrong token is refused with a clear message.
+Also: ``--source`` takes every SOURCE string, and a sensor that stops sending shows as stale.
+
+The subprocess tests (``movin serve --source none`` and ``movin send`` as a user runs them, on a free
+loopback port) are slow: ``pytest -m slow tests/test_sensors_send.py``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from server_doubles import fake_factory
+from websockets.sync.client import connect
+
+from sensors.send import DropOldest, Sender, ingest_url
+from server.app import create_app
+from server.main import ServerThread
+from server.settings import Settings
+from server.sources import SourceError, make_source
+
+ROOT = Path(__file__).resolve().parents[1]
+CLIP = ROOT / "sim" / "assets" / "dataset-1_walk_normal_001.bvh"
+SENSOR = "lidar1"
+
+
+def _session_file(path: Path, n: int = 30) -> Path:
+    rng = np.random.default_rng(0)
+    frames = [rng.uniform(-3, 3, size=(50 + k, 3)).astype(np.float32) for k in range(n)]
+    np.savez(path, points=np.concatenate(frames), frame_offsets=np.cumsum([0] + [len(f) for f in frames]),
+             timestamps=np.arange(n) / 20.0, empty_frames=np.int64(0))
+    return path
+
+
+# ---- in process: a real uvicorn with a stand-in model ------------------------------------------
+
+
+def test_sender_streams_a_session_to_the_ingest_and_the_sensor_goes_stale(tmp_path, monkeypatch):
+    settings = Settings(port=0, data_dir=tmp_path / "data")
+    lines: list[str] = []
+    with ServerThread(create_app(settings, estimator_factory=fake_factory())) as srv:
+        from sensors import open_source
+
+        source = open_source(f"replay:{_session_file(tmp_path / 's.npz')}")
+        sender = Sender(source, srv.ws_url, SENSOR, report_s=0.5, print_fn=lines.append)
+        assert sender.run() == 0
+        info = httpx.get(srv.url + f"/api/sensors/{SENSOR}").json()
+        assert info["frames_in"] == 30 and info["frames_rejected"] == 0
+        assert info["stale"] is False
+        monkeypatch.setattr("server.session.STALE_AFTER_S", 0.2)
+        deadline = time.monotonic() + 10
+        while not httpx.get(srv.url + "/api/sensors").json()[0]["stale"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert httpx.get(srv.url + "/api/sensors").json()[0]["stale"] is True
+    assert sender.stats.sent == 30 and sender.stats.points == sum(50 + k for k in range(30))
+    assert re.search(r"send: done: 64 points/frame, 0 dropped \(sent 30, reconnects 0", lines[-1]), lines
+
+
+def test_ingest_url_and_the_drop_oldest_queue():
+    assert ingest_url("ws://host:8000", "a b") == "ws://host:8000/ws/lidar/a%20b"
+    assert ingest_url("http://host:8000/", "s") == "ws://host:8000/ws/lidar/s"
+    with pytest.raises(ValueError, match="--to must be ws://HOST:PORT"):
+        ingest_url("host:8000", "s")
+    q = DropOldest(2)
+    for k in range(5):
+        q.put(k)
+    assert (q.get(0), q.get(0), q.get(0), q.dropped) == (3, 4, None, 3)
+
+
+def test_serve_source_takes_sensor_sources(tmp_path):
+    pytest.importorskip("rosbags", reason="rosbags is not installed (pip install -e '.[ros]')")
+    from sensors.ros import write_bag
+
+    frames = [np.full((k + 1, 3), k, np.float32) for k in range(4)]
+    bag = write_bag(tmp_path / "run.bag", frames, [3.0, 3.05, 3.15, 3.2])
+    Settings(source=f"ros:{bag}")  # accepted by the settings
+    source = make_source(f"ros:{bag}", "s")
+    got = list(itertools.islice(source._frames(), 6))  # (seconds to the next frame, points), looped
+    assert [d for d, _ in got] == pytest.approx([0.05, 0.1, 0.05, 1 / 15, 0.05, 0.1])  # last: one period (15 Hz)
+    assert [len(p) for _, p in got] == [1, 2, 3, 4, 1, 2]
+    with pytest.raises(SourceError, match=r"--source ros:.*absent.bag.*no such bag"):
+        make_source(f"ros:{tmp_path / 'absent.bag'}", "s")
+    with pytest.raises(ValueError, match="source must be none, sim:CLIP.bvh, replay:FILE or a sensor SOURCE"):
+        Settings(source="kinect:0")
+
+
+# ---- as a user runs them: subprocesses ---------------------------------------------------------
+
+
+class Proc:
+    """A `movin` subprocess whose output is collected on a thread."""
+
+    def __init__(self, args: list[str], env: dict | None = None) -> None:
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen([sys.executable, "-m", "server.cli", *args], cwd=ROOT, text=True,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
+        self._thread = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
+        self._thread.start()
+
+    def wait_for(self, pattern: str, timeout: float = 60.0) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                m = re.search(pattern, line)
+                if m:
+                    return m
+            if self.proc.poll() is not None and not self._thread.is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {pattern!r} in the output:\n{self.text}")
+
+    @property
+    def text(self) -> str:
+        return "".join(self.lines)
+
+    def stop(self, sig=signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            code = self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            code = self.proc.wait(5)
+        self._thread.join(5)
+        return code
+
+
+def _serve(data: Path, port: int = 0, env: dict | None = None) -> tuple[Proc, int]:
+    proc = Proc(["serve", "--source", "none", "--port", str(port), "--data-dir", str(data),
+                 "--log-level", "warning"], env)
+    url = proc.wait_for(r"viewer:\s+http://127\.0\.0\.1:(\d+)/")
+    return proc, int(url.group(1))
+
+
+def _store_calibration(data: Path) -> None:
+    """The calibration a user makes once (movin calibrate, or the viewer's buttons), for the sim's room."""
+    from calibration.store import calibrate_empty_room
+    from sensors.virtual import VirtualSource
+
+    empty = [f.points for f in itertools.islice(VirtualSource(CLIP, loop=False).frames(), 20)]
+    (data / "calibrations").mkdir(parents=True)
+    calibrate_empty_room(empty).save(data / "calibrations" / f"{SENSOR}.json")
+
+
+def _poses(port: int, n: int, timeout: float = 60.0) -> list[dict]:
+    out: list[dict] = []
+    deadline = time.monotonic() + timeout
+    with connect(f"ws://127.0.0.1:{port}/ws/pose/{SENSOR}") as ws:
+        assert json.loads(ws.recv(timeout=10))["type"] == "skeleton"
+        while len(out) < n and time.monotonic() < deadline:
+            msg = json.loads(ws.recv(timeout=max(deadline - time.monotonic(), 0.1)))
+            if msg["type"] == "pose":
+                out.append(msg)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_send_sim_to_serve_poses_come_back_and_it_resumes_after_a_restart(tmp_path):
+    data = tmp_path / "data"
+    _store_calibration(data)
+    server, port = _serve(data)
+    send = None
+    try:
+        send = Proc(["send", f"sim:{CLIP}", "--to", f"ws://127.0.0.1:{port}", "--sensor", SENSOR, "--report", "1"])
+        before = _poses(port, 10)
+        assert len(before) == 10 and all(len(p["rotations"]) == 22 for p in before)
+        assert np.all(np.diff([p["seq"] for p in before]) >= 1)
+        send.wait_for(r"send: [\d.]+ frames/s, \d+ points/frame, \d+ dropped")
+        assert server.stop() in (0, -signal.SIGTERM)
+        send.wait_for(r"send: (connection lost|cannot reach the server)")
+        server, port2 = _serve(data, port)  # the same address: send finds it again by itself
+        assert port2 == port
+        send.wait_for(r"send: connected again to ws://127\.0\.0\.1")
+        after = _poses(port, 10)
+        assert len(after) == 10
+        info = httpx.get(f"http://127.0.0.1:{port}/api/sensors/{SENSOR}").json()
+        assert info["state"] == "tracking" and info["source"] == "websocket" and info["stale"] is False
+    finally:
+        code = send.stop(signal.SIGINT) if send else None
+        server.stop()
+    print(send.text)
+    assert code == 0, send.text
+    final = re.search(r"send: done: (\d+) points/frame, (\d+) dropped \(sent (\d+), reconnects (\d+)", send.text)
+    assert final and int(final.group(1)) > 1000 and int(final.group(4)) >= 1, send.text
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_wrong_token_is_refused_with_a_clear_message(tmp_path):
+    server, port = _serve(tmp_path / "data", env={"MOVIN_TOKEN": "s3cret"})
+    try:
+        args = ["send", f"sim:{CLIP}", "--to", f"ws://127.0.0.1:{port}", "--sensor", SENSOR]
+        wrong = Proc([*args, "--token", "guess"], env={"MOVIN_TOKEN": ""})
+        assert wrong.proc.wait(60) == 3
+        wrong.stop()
+        assert "refused the token given (wrong token): WebSocket close 1008" in wrong.text, wrong.text
+        missing = Proc(args, env={"MOVIN_TOKEN": ""})
+        assert missing.proc.wait(60) == 3
+        missing.stop()
+        assert "requires a token and none was given" in missing.text, missing.text
+        right = Proc([*args, "--frames", "5"], env={"MOVIN_TOKEN": "s3cret"})
+        assert right.proc.wait(60) == 0, right.text
+        right.stop()
+        assert "sent 5, reconnects 0" in right.text
+        assert httpx.get(f"http://127.0.0.1:{port}/api/sensors/{SENSOR}").json()["frames_in"] == 5
+    finally:
+        server.stop()
