@@ -18,8 +18,11 @@ its firing time, as the manuals do. A distance of 0 is "no return" and gives no 
 
 Frames: the sensor frame of REP 103 (x forward, y left, z up, metres). Velodyne's own frame has y
 forward and x right, azimuth clockwise from y: x = R cos(w) cos(a), y = -R cos(w) sin(a),
-z = R sin(w) (+ the VLP-16's per-laser vertical offset). Timestamps: the packet clock (seconds past
-the hour, unwrapped across hours), the time of the frame's first packet.
+z = R sin(w) + h, where h is the laser's vertical offset: the VLP-16 manual tabulates it (11.2 mm for
+the -15 degree laser ...); for the others it follows from the beams crossing at a focal point
+f in front of the axis (Velodyne's envelope drawings: 28.83 mm HDL-32E, 42.4 mm VLP-32C), h = -f tan(w).
+Timestamps: the packet clock (seconds past the hour, unwrapped across hours), the time of the
+frame's first packet.
 """
 
 from __future__ import annotations
@@ -53,7 +56,14 @@ class VelodyneModel:
     distance_unit_m: float
     block_period_us: float  # time from one block's first firing to the next block's
     azimuth_offset_deg: tuple[float, ...] = ()  # (L,) added to the azimuth, the VLP-32C's staggered lasers
-    vertical_offset_m: tuple[float, ...] = ()  # (L,) added to z, the VLP-16's
+    vertical_offset_m: tuple[float, ...] = ()  # (L,) added to z; () derives it from focal_distance_m
+    focal_distance_m: float = 0.0  # the axis to the point in front of it where all beams cross
+
+    def z_offsets(self) -> np.ndarray:
+        """(L,) metres added to z: a beam leaves the axis ``focal_distance_m`` out, so it starts -f tan(w) high."""
+        if self.vertical_offset_m:
+            return np.asarray(self.vertical_offset_m, dtype=np.float64)
+        return -self.focal_distance_m * np.tan(np.radians(np.asarray(self.vertical_deg, dtype=np.float64)))
 
     def channel_layout(self) -> tuple[np.ndarray, np.ndarray]:
         """(laser id, firing time within the block in us) of each of the 32 channels of a block."""
@@ -68,7 +78,7 @@ class VelodyneModel:
 VLP16 = VelodyneModel(
     "VLP-16", 0x22,
     (-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15),
-    0.002, 110.592,
+    0.002, 110.592, focal_distance_m=0.04191,
     vertical_offset_m=tuple(v / 1000 for v in (11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1,
                                                 5.1, -6.6, 3.7, -8.1, 2.2, -9.7, 0.7, -11.2)))
 HDL32E = VelodyneModel(
@@ -76,12 +86,12 @@ HDL32E = VelodyneModel(
     (-30.67, -9.33, -29.33, -8.00, -28.00, -6.67, -26.67, -5.33, -25.33, -4.00, -24.00, -2.67, -22.67, -1.33,
      -21.33, 0.00, -20.00, 1.33, -18.67, 2.67, -17.33, 4.00, -16.00, 5.33, -14.67, 6.67, -13.33, 8.00, -12.00,
      9.33, -10.67, 10.67),
-    0.002, 46.08)
+    0.002, 46.08, focal_distance_m=0.02883)
 VLP32C = VelodyneModel(
     "VLP-32C", 0x28,
     (-25, -1, -1.667, -15.639, -11.31, 0, -0.667, -8.843, -7.254, 0.333, -0.333, -6.148, -5.333, 1.333, 0.667,
      -4, -4.667, 1.667, 1, -3.667, -3.333, 3.333, 2.333, -2.667, -3, 7, 4.667, -2.333, -2, 15, 10.333, -1.333),
-    0.004, 55.296,
+    0.004, 55.296, focal_distance_m=0.0424,
     azimuth_offset_deg=(1.4, -4.2, 1.4, -1.4, 1.4, -1.4, 4.2, -1.4, 1.4, -4.2, 1.4, -1.4, 4.2, -1.4, 4.2, -1.4,
                         1.4, -4.2, 1.4, -4.2, 4.2, -1.4, 1.4, -1.4, 1.4, -1.4, 1.4, -4.2, 4.2, -1.4, 1.4, -1.4))
 MODELS = {m.product_id: m for m in (VLP16, HDL32E, VLP32C)}
@@ -134,8 +144,7 @@ def decode_packet(payload: bytes) -> DecodedPacket:
     a = np.radians(c_az)
     xy = r * np.cos(w)[None, :]
     z = r * np.sin(w)[None, :]
-    if model.vertical_offset_m:
-        z = z + np.asarray(model.vertical_offset_m)[laser][None, :]
+    z = z + model.z_offsets()[laser][None, :]
     pts = np.stack([xy * np.cos(a), -xy * np.sin(a), z], axis=-1)  # (12, 32, 3)
     keep = r > 0
     return DecodedPacket(pts[keep].astype(np.float32), fire_az[keep].astype(np.float32), timestamp_us, model,

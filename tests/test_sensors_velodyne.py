@@ -37,7 +37,8 @@ def naive_points(model, block_az, dist, gap):
             if model.azimuth_offset_deg:
                 az += model.azimuth_offset_deg[laser]
             w, a = math.radians(model.vertical_deg[laser]), math.radians(az)
-            z = r * math.sin(w) + (model.vertical_offset_m[laser] if model.vertical_offset_m else 0.0)
+            h = model.vertical_offset_m[laser] if model.vertical_offset_m else -model.focal_distance_m * math.tan(w)
+            z = r * math.sin(w) + h
             # Velodyne frame (y forward, x right) turned into REP 103 (x forward, y left)
             out.append((r * math.cos(w) * math.cos(a), -r * math.cos(w) * math.sin(a), z))
     return np.array(out)
@@ -70,6 +71,16 @@ def test_packet_decodes_to_the_manual_formula(model):
         np.testing.assert_allclose(dec.points, want, atol=1e-4)  # only float32 rounding: distances are on the grid
 
 
+def test_dual_return_packet():
+    # dual return: blocks come in pairs at one azimuth (strongest, last); the rotor turns between pairs
+    rng = np.random.default_rng(5)
+    az = 10.0 + np.repeat(np.arange(6) * 0.4, 2)
+    dist = np.round(rng.uniform(1, 20, (12, 32)) / 0.002) * 0.002
+    dec = decode_packet(encode_packet(VLP16, az, dist, return_mode=0x39))
+    assert dec.return_mode == "dual" and len(dec.points) == 12 * 32
+    np.testing.assert_allclose(dec.points, naive_points(VLP16, az, dist, 0.4), atol=1e-4)
+
+
 def test_known_return_straight_ahead():
     # laser 14 of a VLP-16 points 1 degree down; azimuth 90 degrees is to the sensor's right (-y in REP 103)
     dist = np.zeros((12, 32))
@@ -78,6 +89,29 @@ def test_known_return_straight_ahead():
     (p,) = decode_packet(encode_packet(VLP16, az + 90.0, dist)).points
     assert p == pytest.approx([0.0, -10.0 * math.cos(math.radians(-1)),
                                -10.0 * math.sin(math.radians(1)) + 0.0007], abs=1e-4)
+
+
+def test_vlp16_offsets_are_its_focal_distance():
+    # the manual's table of vertical offsets and the envelope drawing's 41.91 mm focal distance agree
+    h = -VLP16.focal_distance_m * np.tan(np.radians(VLP16.vertical_deg))
+    np.testing.assert_allclose(VLP16.vertical_offset_m, h, atol=1e-4)
+    assert HDL32E.z_offsets()[0] == pytest.approx(0.02883 * math.tan(math.radians(30.67)))
+
+
+def test_agrees_with_velodyne_decoder(tmp_path):
+    vd = pytest.importorskip("velodyne_decoder", reason="SKIPPED: the cross-check needs velodyne-decoder installed")
+    from scipy.spatial import cKDTree
+
+    for model, vm in ((VLP16, vd.Model.VLP16), (VLP32C, vd.Model.VLP32C), (HDL32E, vd.Model.HDL32E)):
+        packets, _, _ = revolution_packets(model, turns=2)
+        path = tmp_path / f"{model.name}.pcap"
+        write_pcap(path, [(float(i), p) for i, p in enumerate(packets)], dst_port=2368)
+        mine = np.concatenate([f.points for f in velodyne.open(str(path), "v").frames()])
+        cfg = vd.Config(model=vm)
+        cfg.min_range, cfg.max_range = 0.0, 1000.0
+        theirs = np.concatenate([np.asarray(pc)[:, :3] for _, pc in vd.read_pcap(str(path), cfg)])
+        d, _ = cKDTree(mine).query(theirs)
+        assert len(theirs) > 0.95 * len(mine) and np.percentile(d, 99) < 0.003, model.name
 
 
 def test_pcap_gives_one_frame_a_revolution(tmp_path):
