@@ -253,9 +253,11 @@ class SdkSource:
             self._src = sdk.open_source(url, sensor_idx=0, **kwargs)
         except Exception as e:  # the SDK raises its own and RuntimeError types: name them with the source
             raise SourceError(f"{name}: ouster-sdk could not open {url!r}: {e}") from e
-        info = self._src.sensor_info[0]
-        self.rate_hz = float(info.format.fps or 10)
+        infos = getattr(self._src, "sensor_info", None)  # SDK 1.x: a list, one per sensor
+        info = infos[0] if infos else self._src.metadata  # SDK 0.x: the one sensor's
+        self.rate_hz = float(getattr(info.format, "fps", 0) or 10)
         self._lut = core.XYZLut(info)
+        self._frame_type = getattr(core, "LidarFrame", None) or core.LidarScan  # 1.x renamed LidarScan
         self._core = core
         self._closed = False
 
@@ -264,11 +266,11 @@ class SdkSource:
         for scan in self._src:
             if self._closed:
                 return
-            if not isinstance(scan, core.LidarFrame):  # a FrameSet (or list), one per sensor: sensor_idx=0 keeps ours
+            if not isinstance(scan, self._frame_type):  # a FrameSet (or list), one per sensor: sensor_idx=0 keeps ours
                 scan = scan[0] if len(scan) else None
             if scan is None:
                 continue
-            self.stats.packets += 1
+            self.stats.packets += 1  # here: scans the SDK assembled
             try:
                 rng = scan.field(core.ChanField.RANGE)
                 xyz = self._lut(rng)  # (H, W, 3) metres, sensor frame
