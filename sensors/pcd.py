@@ -5,8 +5,8 @@ first way that applies:
 
 1. a sidecar ``timestamps.txt`` (or ``.csv``) in the folder: one line a frame, either
    ``SECONDS`` (in file order) or ``FILENAME SECONDS`` (space or comma between; ``#`` comments);
-2. file names that are numbers of seconds, as ``pcl_ros``'s ``bag_to_pcd`` writes them
-   (``1700000000.050000000.pcd``);
+2. file names that are decimal numbers of seconds, as ``pcl_ros``'s ``bag_to_pcd`` writes them
+   (``1700000000.050000000.pcd``; plain frame numbers such as ``0001.pcd`` only give the order);
 3. the frame rate: frame i at i / HZ (``#HZ`` after the folder, default 20).
 
 Points are taken as they are in the file (the sensor frame: x forward, y left, z up). A file that
@@ -28,6 +28,7 @@ from sensors.registry import skip_malformed
 SUFFIXES = (".pcd", ".ply")
 SIDECARS = ("timestamps.txt", "timestamps.csv")
 DEFAULT_RATE_HZ = 20.0
+_SECONDS = re.compile(r"\d+\.\d+")
 _DECLARED = re.compile(rb"^(?:POINTS|element vertex)\s+(\d+)\s*$", re.MULTILINE)
 
 
@@ -68,10 +69,11 @@ def read_sidecar(path: Path, files: list[Path]) -> np.ndarray:
 
 
 def stamps_from_names(files: list[Path]) -> np.ndarray | None:
-    try:
-        return np.array([float(f.stem) for f in files], dtype=np.float64)
-    except ValueError:
+    """Seconds from names such as ``1700000000.050000000.pcd`` (a decimal point in every one: plain
+    frame numbers such as ``0001.pcd`` are an order, not a time)."""
+    if not all(_SECONDS.fullmatch(f.stem) for f in files):
         return None
+    return np.array([float(f.stem) for f in files], dtype=np.float64)
 
 
 class FolderSource:

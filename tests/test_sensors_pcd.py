@@ -61,6 +61,11 @@ def test_timestamps_from_file_names_as_bag_to_pcd_writes_them(tmp_path):
     got = list(open_source(f"pcd:{tmp_path}").frames())
     assert [f.timestamp for f in got] == pytest.approx([1700000000.0, 1700000000.05, 1700000000.1])
     np.testing.assert_allclose(got[0].points, frames[1], atol=1e-6)
+    for k, points in enumerate(frames):  # frame numbers: an order, not seconds
+        _write(tmp_path / f"{k:04d}.pcd", points)
+    for f in tmp_path.glob("1700*.pcd"):
+        f.unlink()
+    assert open_source(f"pcd:{tmp_path}").rate_hz == 20.0
 
 
 def test_a_broken_file_is_counted_and_skipped_and_an_empty_one_kept(tmp_path):
