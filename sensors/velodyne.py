@@ -21,8 +21,8 @@ forward and x right, azimuth clockwise from y: x = R cos(w) cos(a), y = -R cos(w
 z = R sin(w) + h, where h is the laser's vertical offset: the VLP-16 manual tabulates it (11.2 mm for
 the -15 degree laser ...); for the others it follows from the beams crossing at a focal point
 f in front of the axis (Velodyne's envelope drawings: 28.83 mm HDL-32E, 42.4 mm VLP-32C), h = -f tan(w).
-Timestamps: the packet clock (seconds past the hour, unwrapped across hours), the time of the
-frame's first packet.
+Timestamps: the packet clock (seconds past the hour, unwrapped across hours), the firing time of the
+frame's first point.
 """
 
 from __future__ import annotations
@@ -106,6 +106,7 @@ class DecodedPacket:
     points: np.ndarray  # (M, 3) float32, REP 103 sensor frame, metres, in firing order
     azimuth_deg: np.ndarray  # (M,) float32 in [0, 360), the rotor's interpolated azimuth at each point's firing
     timestamp_us: int  # microseconds past the hour, the first firing of the first block
+    offset_us: np.ndarray  # (M,) float32, each point's firing time after ``timestamp_us``
     model: VelodyneModel
     return_mode: str
 
@@ -147,8 +148,10 @@ def decode_packet(payload: bytes) -> DecodedPacket:
     z = z + model.z_offsets()[laser][None, :]
     pts = np.stack([xy * np.cos(a), -xy * np.sin(a), z], axis=-1)  # (12, 32, 3)
     keep = r > 0
-    return DecodedPacket(pts[keep].astype(np.float32), fire_az[keep].astype(np.float32), timestamp_us, model,
-                         RETURN_MODES[mode])
+    firing = np.arange(BLOCKS) // (2 if mode == 0x39 else 1)  # (12,) dual return: two blocks a firing
+    offset = firing[:, None] * model.block_period_us + t_us[None, :]  # (12, 32)
+    return DecodedPacket(pts[keep].astype(np.float32), fire_az[keep].astype(np.float32), timestamp_us,
+                         offset[keep].astype(np.float32), model, RETURN_MODES[mode])
 
 
 def encode_packet(model: VelodyneModel, azimuth_deg: np.ndarray, distance_m: np.ndarray, *,
@@ -244,14 +247,14 @@ class VelodyneSource:
                     piece, paz = dec.points[start:cut], az[start:cut]
                     if len(piece):
                         if first_az is None:
-                            first_az, t0 = float(paz[0]), t
+                            first_az, t0 = float(paz[0]), t + float(dec.offset_us[start]) * 1e-6
                         parts.append(piece)
                         last_az = float(paz[-1])
                     if cut is not None:
                         frame = finish(began_at_wrap)
                         if frame is not None:
                             yield frame
-                        parts, first_az, began_at_wrap, t0 = [], None, True, t
+                        parts, first_az, began_at_wrap, t0 = [], None, True, None
                         start = cut
             frame = finish(False)
             if frame is not None:

@@ -131,7 +131,8 @@ def test_pcap_gives_one_frame_a_revolution(tmp_path):
         assert abs(len(f.points) - sum(len(w) for w in want[k * per_turn:(k + 1) * per_turn])) < 32
     assert frames[0].points.dtype == np.float32 and frames[0].points.shape[1] == 3
     stamps = [f.timestamp for f in frames]
-    assert stamps == sorted(stamps) and stamps[1] - stamps[0] == pytest.approx(0.1, abs=0.002)
+    # a frame's time is its first point's firing: one turn is 900 blocks of 110.592 us apart
+    assert np.diff(stamps) == pytest.approx([900 * 110.592e-6] * 2, abs=5e-6)  # the packets carry whole microseconds
     assert src.live is False and src.rate_hz == 10.0 and src.model is VLP16
 
 
@@ -182,7 +183,8 @@ def test_clock_wraps_at_the_hour(tmp_path):
     path = tmp_path / "hour.pcap"
     write_pcap(path, [(float(i), p) for i, p in enumerate(packets)], dst_port=2368)
     stamps = [f.timestamp for f in velodyne.open(str(path), "velodyne:h").frames()]
-    assert len(stamps) == 3 and np.all(np.diff(stamps) == pytest.approx(0.1, abs=0.002))
+    assert len(stamps) == 3
+    assert np.diff(stamps) == pytest.approx([900 * 110.592e-6] * 2, abs=5e-6)  # the packets carry whole microseconds
     assert stamps[-1] > 3600.0
 
 
