@@ -5,7 +5,8 @@ sends its point data (Livox's defaults: sensor 192.168.1.1xx, host 192.168.1.50;
 address to 192.168.1.50, or the sensor's "host IP" in Livox Viewer 2, and its work mode to normal).
 ``livox:udp:192.168.1.12`` takes only that sensor's packets when several share the port;
 ``livox:udp:57000`` (or ``livox:udp:IP:57000``) listens on another port, the HAP's default.
-``livox:take.lvx2`` plays a Livox Viewer 2 recording (``#N`` picks the file's N-th device, default 0).
+``livox:take.lvx2`` plays a Livox Viewer 2 recording (``#N`` picks the file's N-th device, default 0);
+``livox:take.pcap`` a Wireshark/tcpdump capture of the point stream (``#PORT`` if not 56301).
 A non-repetitive scan has no revolutions, so packets are gathered into frames by their timestamps at
 a chosen rate: 20 Hz unless the SOURCE ends in ``@HZ`` (``livox:udp@10``). No extra is needed: the
 decoder is numpy.
@@ -44,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from sensors.base import SensorFrame, SourceError, SourceStats
-from sensors.pcap import UdpReceiver
+from sensors.pcap import UdpPacket, UdpReceiver, read_udp
 
 POINT_PORT = 56301  # Mid-360 host point-data port
 HEADER_BYTES = 36
@@ -220,24 +221,27 @@ def _note(stats: SourceStats, why: str) -> None:
 # --- live ------------------------------------------------------------------------------------------
 
 
-class LivoxUdpSource:
-    """A Livox SDK 2 sensor's point stream, framed at ``rate_hz``."""
+class LivoxStreamSource:
+    """A Livox SDK 2 sensor's point-data packets (from a socket, or a capture of one), framed at ``rate_hz``."""
 
-    live = True
     crc_trial = 16  # packets: if every one of the first this many fails the CRC, the sensor is trusted without it
 
-    def __init__(self, name: str, receiver: UdpReceiver, *, sensor_ip: str | None, rate_hz: float) -> None:
+    def __init__(self, name: str, packets: Iterable[UdpPacket], *, sensor_ip: str | None, rate_hz: float,
+                 receiver: UdpReceiver | None = None) -> None:
         self.name = name
+        self.live = receiver is not None
         self.rate_hz = rate_hz
         self.stats = SourceStats()
+        self._packets = packets
         self._rx = receiver
         self._sensor_ip = sensor_ip
         self._crc_checked = True
         self._crc_fails = self._crc_seen = 0
 
     @property
-    def address(self) -> tuple[str, int]:
-        return self._rx.address
+    def address(self) -> tuple[str, int] | None:
+        """Where a live source listens (host, port)."""
+        return self._rx.address if self._rx else None
 
     def packets(self, stream: Iterable) -> Iterator[PointPacket]:
         for pkt in stream:
@@ -266,7 +270,7 @@ class LivoxUdpSource:
 
     def frames(self) -> Iterator[SensorFrame]:
         asm = RateAssembler(self.rate_hz, self.stats)
-        for dec in self.packets(self._rx):
+        for dec in self.packets(self._packets):
             frame = asm.add(dec.timestamp_ns * 1e-9, dec.points)
             if frame is not None:
                 yield frame
@@ -275,7 +279,8 @@ class LivoxUdpSource:
             yield frame
 
     def close(self) -> None:
-        self._rx.close()
+        if self._rx is not None:
+            self._rx.close()
 
 
 # --- .lvx2 files -------------------------------------------------------------------------------------
@@ -429,7 +434,7 @@ def _split_rate(arg: str, name: str) -> tuple[str, float]:
 
 
 def open(arg: str, name: str, *, rate_hz: float | None = None):  # noqa: A001 - the registry's per-module name
-    """``udp[:SENSOR_IP][:PORT][@HZ]`` (live) or ``FILE.lvx2[#DEVICE][@HZ]`` (a recording)."""
+    """``udp[:SENSOR_IP][:PORT][@HZ]`` (live), ``FILE.lvx2[#DEVICE][@HZ]`` or ``FILE.pcap[#PORT][@HZ]``."""
     arg, rate = _split_rate(arg, name)
     rate = rate_hz if rate_hz is not None else rate
     if arg == "udp" or arg.startswith("udp:"):
@@ -446,11 +451,15 @@ def open(arg: str, name: str, *, rate_hz: float | None = None):  # noqa: A001 - 
         # a sensor on loopback (a test, a replayer) is only reachable there; a real one on any interface
         host = "127.0.0.1" if sensor_ip and sensor_ip.startswith("127.") else ""
         rx = UdpReceiver(host, port, what=name)
-        return LivoxUdpSource(name, rx, sensor_ip=sensor_ip, rate_hz=rate)
+        return LivoxStreamSource(name, rx, sensor_ip=sensor_ip, rate_hz=rate, receiver=rx)
     path_text, _, dev = arg.partition("#")
     path = Path(path_text)
     if not path_text or not path.is_file():
         raise SourceError(f"{name}: no such recording {path_text!r} (give livox:FILE.lvx2 or livox:udp[:IP])")
+    if path.suffix.lower() in (".pcap", ".pcapng"):
+        if dev and not dev.isdigit():
+            raise SourceError(f"{name}: port {dev!r} after '#' must be a number")
+        return LivoxStreamSource(name, read_udp(path, port=int(dev or POINT_PORT)), sensor_ip=None, rate_hz=rate)
     if path.suffix.lower() == ".lvx":
         raise SourceError(f"{name}: .lvx (Livox Viewer 1) recordings are not read; record .lvx2 with Livox Viewer 2")
     if dev and not dev.isdigit():

@@ -28,6 +28,7 @@ from sensors.livox import (
     encode_points,
     write_lvx2,
 )
+from sensors.pcap import write_pcap
 
 # the quantum of each layout, as a bound on the error of one coordinate (spherical: 0.01 degree at 12 m + 1 mm)
 TOL = {DATA_HIGH: 0.0005 + 1e-6, DATA_LOW: 0.005 + 1e-6, DATA_SPHERICAL: 0.003, DATA_DUAL: 0.0005 + 1e-6}
@@ -186,6 +187,20 @@ def test_live_rate_and_sensor_filter_and_bad_packets():
         other.close()
     assert other.stats.packets == 1 and len(frames) == 1
     assert np.abs(frames[0].points - clouds[5]).max() <= TOL[DATA_LOW]
+
+
+def test_pcap_of_the_point_stream(tmp_path):
+    packets, clouds, stamps = mid360_stream(0.1, data_type=DATA_SPHERICAL, packets_per_s=200)
+    path = tmp_path / "mid360.pcap"
+    write_pcap(path, [(s * 1e-9, p) for s, p in zip(stamps, packets)], dst_port=56301, src="192.168.1.12",
+               dst="192.168.1.50")
+    src = livox.open(str(path), f"livox:{path}")
+    assert not src.live and src.address is None
+    frames = list(src.frames())
+    assert len(frames) == 2 and src.stats.packets == 20 and src.stats.malformed == 0
+    for k, f in enumerate(frames):
+        assert np.abs(f.points - np.concatenate(clouds[k * 10:(k + 1) * 10])).max() <= TOL[DATA_SPHERICAL]
+    assert list(livox.open(f"{path}#56302", "livox:other-port").frames()) == []
 
 
 def lvx2_frames(packets_per_frame=10, frames=4, data_type=DATA_HIGH, lidar_id=MID360.lidar_id):
