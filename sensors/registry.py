@@ -43,18 +43,15 @@ SCHEMES: dict[str, Scheme] = {s.name: s for s in (
            "an Intel RealSense depth camera (live) or its .bag recording"),
     Scheme("ouster", "sensors.ouster", "ouster", "ouster:HOST | ouster:FILE.pcap|.osf",
            "an Ouster OS0/OS1/OS2 (live) or its recording"),
-    Scheme("velodyne", "sensors.velodyne", "velodyne", "velodyne:FILE.pcap | velodyne:udp[:PORT]",
+    Scheme("velodyne", "sensors.velodyne", None, "velodyne:FILE.pcap | velodyne:udp[:PORT]",
            "a Velodyne spinning LiDAR: a pcap capture or live UDP packets"),
-    Scheme("livox", "sensors.livox", "livox", "livox:udp[:IP] | livox:FILE.lvx2",
+    Scheme("livox", "sensors.livox", None, "livox:udp[:IP] | livox:FILE.lvx2",
            "a Livox Mid-360 / HAP over the SDK 2 protocol (live) or an .lvx2 recording"),
 )}
 
 # Top-level names of the vendor libraries, so an ImportError of one of them is reported as the
 # extra to install rather than as a bug.
-VENDOR_LIBRARIES: dict[str, str] = {
-    "rosbags": "ros", "pyrealsense2": "realsense", "ouster": "ouster", "velodyne_decoder": "velodyne",
-    "dpkt": "velodyne", "scapy": "velodyne",
-}
+VENDOR_LIBRARIES: dict[str, str] = {"rosbags": "ros", "pyrealsense2": "realsense", "ouster": "ouster"}
 
 
 def parse_source(spec: str) -> tuple[Scheme, str]:
