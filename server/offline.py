@@ -183,11 +183,7 @@ def cmd_infer(argv: list[str]) -> int:
     from model.runtime import PoseEstimator
     from model.smoothing import PoseSmoother
 
-    try:
-        src = load_source(args.input)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"movin infer: {e}", file=sys.stderr)
-        return 2
+    src = load_source(args.input)
     if args.empty_frames is not None:
         if not 0 <= args.empty_frames < len(src.frames):
             raise SystemExit(f"movin infer: --empty-frames {args.empty_frames} out of 0..{len(src.frames) - 1}")

@@ -64,5 +64,5 @@ def test_infer_on_sim_and_pcd_sources(session, tmp_path, capsys):
     assert movin(["infer", f"sim:{CLIP}", "-o", str(sim)]) == 0  # plays the clip once, after 20 empty frames
     assert "frames from input frame 20" in capsys.readouterr().out
     assert sim.stat().st_size > 1000
-    assert movin(["infer", "ros:absent.bag", "-o", str(out)]) == 2
-    assert "no such bag" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no such bag"):
+        movin(["infer", "ros:absent.bag", "-o", str(out)])
