@@ -1,8 +1,9 @@
 """``realsense:[SERIAL|FILE.bag]``: an Intel RealSense depth camera, live or recorded, via ``pyrealsense2``.
 
 ``realsense:`` opens the first camera, ``realsense:SERIAL`` the one with that serial number,
-``realsense:FILE.bag`` a recording made by the RealSense Viewer or ``rs-record`` (played as fast as
-it is read, its own timestamps kept). Each depth frame becomes points with the stream's own
+``realsense:FILE.bag`` (or ``.db3``, what SDK 2.57 and later record) a recording made by the
+RealSense Viewer, ``rs-record`` or ``pyrealsense2.recorder`` (played as fast as it is read, its own
+timestamps kept). Each depth frame becomes points with the stream's own
 intrinsics (pinhole: ``x = (u - ppx) / fx * z``, ``y = (v - ppy) / fy * z``; the D400 depth stream
 is undistorted), in metres through the device's depth scale, then turned from the camera's optical
 frame (z forward, x right, y down) to the sensor frame (x forward, y left, z up). Pixels without
@@ -25,6 +26,7 @@ EXTRA = "realsense"
 MAX_POINTS = 50_000
 MAX_RANGE_M = 8.0
 WAIT_MS = 2000
+RECORDING_SUFFIXES = (".bag", ".db3")  # the SDK records ROS 1 .bag files, from 2.57 on ROS 2 .db3
 
 
 def stride_for(width: int, height: int, max_points: int = MAX_POINTS) -> int:
@@ -50,7 +52,7 @@ class RealSenseSource:
     def __init__(self, arg: str, name: str) -> None:
         self.name = name
         self.rs = rs = require("pyrealsense2", name, EXTRA)
-        self.file = arg if arg.endswith(".bag") else None
+        self.file = arg if arg.endswith(RECORDING_SUFFIXES) else None
         self.live = self.file is None
         self.stats = SourceStats()
         config = rs.config()
