@@ -1,8 +1,11 @@
 """``ros:BAG[#TOPIC]``: ``sensor_msgs/PointCloud2`` messages of a ROS bag, via ``rosbags`` (pure Python).
 
 ``BAG`` is a ROS 1 ``.bag`` file, or a ROS 2 bag: its folder (the one holding ``metadata.yaml``)
-or a ``.db3`` / ``.mcap`` file inside it. ``TOPIC`` picks the topic; without it the bag's only
-PointCloud2 topic is used (several: the error lists them). Any field layout decodes: ``x``, ``y``,
+or a ``.db3`` / ``.mcap`` file inside it, or an MCAP file on its own (as Foxglove and other tools
+write them: ROS 2 messages, ``ros2msg`` schemas, CDR), read with the ``mcap`` package.
+
+``TOPIC`` picks the topic; without it the bag's only PointCloud2 topic is used (several: the error
+lists them). Any field layout decodes: ``x``, ``y``,
 ``z`` of any numeric type (float32 and float64 in practice) at any offset, padding and extra
 fields (intensity, ring, time) skipped, row padding (``row_step`` > ``width * point_step``),
 organized clouds (``height`` > 1), either byte order. Points that are NaN (no return in an
@@ -18,6 +21,7 @@ and the tests' bags), next to the reader as the style asks.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,12 +39,14 @@ R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]],
 
 
 def bag_path(path: str | Path) -> Path:
-    """The path ``rosbags`` opens: a ROS 1 file, or a ROS 2 bag's folder (from a file in it)."""
+    """The path to open: a ROS 1 file, a ROS 2 bag's folder (from a file in it), or a lone MCAP."""
     path = Path(path)
-    if path.is_file() and path.suffix in (".db3", ".mcap"):
+    if path.is_file() and path.suffix == ".db3":
         if not (path.parent / "metadata.yaml").exists():
-            raise SourceError(f"{path}: a ROS 2 bag file without its metadata.yaml next to it; "
+            raise SourceError(f"{path}: a ROS 2 .db3 file without its metadata.yaml next to it; "
                               "open the bag's folder as recorded by `ros2 bag record`")
+        return path.parent
+    if path.is_file() and path.suffix == ".mcap" and (path.parent / "metadata.yaml").exists():
         return path.parent
     return path
 
@@ -131,6 +137,8 @@ class BagSource:
         self.rate_hz = round((count - 1) / duration, 3) if count > 1 and duration > 0 else 20.0
 
     def _open(self):
+        if self.path.is_file() and self.path.suffix == ".mcap":
+            return LoneMcapReader(self.path)
         return self._AnyReader([self.path])
 
     def frames(self) -> Iterator[SensorFrame]:
@@ -156,6 +164,59 @@ def open(arg: str, name: str) -> BagSource:  # noqa: A001 - the registry's entry
     if not path:
         raise SourceError(f"{name!r}: expected ros:BAG[#TOPIC]")
     return BagSource(path, topic or None, name)
+
+
+class LoneMcapReader:
+    """The few calls of ``rosbags.highlevel.AnyReader`` that ``BagSource`` makes, for an MCAP file
+    without a rosbag2 ``metadata.yaml``: channels are connections, ``ros2msg`` schemas are parsed
+    into a ``rosbags`` typestore, messages deserialize from CDR."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.connections: list = []
+        self.duration = 0
+
+    def __enter__(self) -> LoneMcapReader:
+        from mcap.reader import make_reader
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        self._file = self.path.open("rb")
+        self._reader = make_reader(self._file)
+        summary = self._reader.get_summary()
+        if summary is None:
+            raise ValueError("no summary section (an MCAP file that was not closed properly)")
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        types: dict = {}
+        self.connections = []
+        for channel in summary.channels.values():
+            schema = summary.schemas.get(channel.schema_id)
+            if schema is None or schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
+                continue
+            types.update(get_types_from_msg(schema.data.decode(), schema.name))
+            self.connections.append(_Channel(channel.topic, schema.name, int(counts.get(channel.id, 0))))
+        self.typestore = get_typestore(Stores.EMPTY)
+        self.typestore.register(types)
+        if summary.statistics and summary.statistics.message_count:
+            self.duration = summary.statistics.message_end_time - summary.statistics.message_start_time
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._file.close()
+
+    def messages(self, connections):
+        by_topic = {c.topic: c for c in connections}
+        for _, channel, message in self._reader.iter_messages(topics=list(by_topic)):
+            yield by_topic[channel.topic], message.log_time, message.data
+
+    def deserialize(self, raw: bytes, msgtype: str):
+        return self.typestore.deserialize_cdr(raw, msgtype)
+
+
+@dataclass(frozen=True)
+class _Channel:
+    topic: str
+    msgtype: str
+    msgcount: int
 
 
 # ---- writing -----------------------------------------------------------------------------------

@@ -127,6 +127,20 @@ def test_ros2_bag_opens_from_its_storage_file_too(tmp_path):
     assert [f.points.shape for f in source.frames()] == [f.shape for f in frames]
 
 
+@pytest.mark.parametrize("layout", ["xyzi32", "ouster64"])
+def test_an_mcap_file_on_its_own(tmp_path, layout):
+    frames = _frames(3, seed=5)
+    stamps = [20.0, 20.05, 20.1]
+    path = _write(tmp_path / "run", "mcap", layout, frames, stamps)
+    (path / "metadata.yaml").unlink()  # as Foxglove and other tools write MCAP: no rosbag2 folder
+    lone = (path / "run.mcap").rename(tmp_path / "take.mcap")
+    source = open_source(f"ros:{lone}")
+    got = list(source.frames())
+    assert source.topic == "/ouster/points" and source.rate_hz == pytest.approx(20.0, rel=1e-3)
+    assert all(np.array_equal(f.points, p) for f, p in zip(got, frames)) and len(got) == 3
+    assert [f.timestamp for f in got] == pytest.approx(stamps)
+
+
 def test_a_truncated_message_is_counted_and_skipped(tmp_path):
     frames = _frames(5)
     stamps = [10.0 + 0.05 * k for k in range(5)]
