@@ -68,6 +68,62 @@ def test_sender_streams_a_session_to_the_ingest_and_the_sensor_goes_stale(tmp_pa
     assert re.search(r"send: done: 64 points/frame, 0 dropped \(sent 30, reconnects 0", lines[-1]), lines
 
 
+class LiveFake:
+    """A live device: frame k comes once the sender has sent k frames (so none is dropped however
+    loaded the machine is), stamped with the device's own clock."""
+
+    live = True
+    rate_hz = 20.0
+    name = "fake:live"
+
+    def __init__(self, n: int) -> None:
+        from sensors import SourceStats
+
+        self.n, self.stats, self.sender = n, SourceStats(), None
+
+    def frames(self):
+        from sensors import SensorFrame
+
+        for k in range(self.n):
+            deadline = time.monotonic() + 10
+            while self.sender.stats.sent < k and time.monotonic() < deadline:
+                time.sleep(0.002)
+            yield SensorFrame(np.full((k + 1, 3), k, np.float32), 1.7e9 + 0.05 * k)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_live_source_goes_out_as_movl_frames_with_the_devices_timestamps():
+    from websockets.sync.server import serve
+
+    from server.protocol import decode_lidar_frame
+
+    received, requests = [], []
+
+    def handler(ws):
+        requests.append((ws.request.path, ws.request.headers.get("Authorization")))
+        for message in ws:
+            received.append(decode_lidar_frame(message))
+
+    with serve(handler, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        port = server.socket.getsockname()[1]
+        source = LiveFake(6)
+        sender = Sender(source, f"ws://127.0.0.1:{port}", "front", token="t0k", max_frames=6,
+                        print_fn=lambda line: None)
+        source.sender = sender
+        assert sender.run() == 0
+        deadline = time.monotonic() + 10
+        while len(received) < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        server.shutdown()
+    assert requests == [("/ws/lidar/front", "Bearer t0k")]
+    assert [f.timestamp for f in received] == [1.7e9 + 0.05 * k for k in range(6)]
+    assert [f.points.tolist() for f in received] == [[[k, k, k]] * (k + 1) for k in range(6)]
+    assert sender.stats.dropped == 0 and sender.queue.dropped == 0
+
+
 def test_ingest_url_and_the_drop_oldest_queue():
     assert ingest_url("ws://host:8000", "a b") == "ws://host:8000/ws/lidar/a%20b"
     assert ingest_url("http://host:8000/", "s") == "ws://host:8000/ws/lidar/s"
