@@ -88,7 +88,7 @@ class PacedSource:
                 if self._stop.is_set():
                     return
                 now = time.perf_counter()
-                if now - due > duration:  # stalled (suspend, debugger): restart the clock, no burst
+                if now - due > duration > 0:  # stalled (suspend, debugger): restart the clock, no burst
                     self.late += 1
                     due = now
                 session.submit(time.time(), s_points)
@@ -182,7 +182,8 @@ def make_source(spec: str, sensor: str, *, auto_calibrate: str = "if-needed") ->
 
 def sensor_frames(spec: str) -> tuple[Callable[[], Frames], int]:
     """A ``sensors`` SOURCE (opened now, so a bad one fails at start-up): files paced by their
-    timestamps and opened again at their end (a loop), devices unpaced (they pace themselves)."""
+    timestamps and opened again at their end (a loop), devices unpaced (duration 0: they pace
+    themselves)."""
     from sensors import SourceError as SensorSourceError
     from sensors import open_source
 
