@@ -210,6 +210,11 @@ class Sender:
                     self.stats.reconnects += 1
                     self._wait_retry(f"connection lost (close {code})", backoff)
                     backoff = min(backoff * 2, MAX_BACKOFF_S)
+                except OSError as e:  # the network went away under the socket
+                    self.queue.clear()
+                    self.stats.reconnects += 1
+                    self._wait_retry(f"connection lost ({type(e).__name__}: {e})", backoff)
+                    backoff = min(backoff * 2, MAX_BACKOFF_S)
                 finally:
                     self._connected = False
         except Refused as e:
