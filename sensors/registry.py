@@ -14,6 +14,7 @@ leave this package on one monotonic clock whatever the device or file did.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from sensors.base import MissingExtra, Source, SourceError, SourceStats
@@ -33,8 +34,8 @@ class Scheme:
 SCHEMES: dict[str, Scheme] = {s.name: s for s in (
     Scheme("sim", "sensors.virtual", None, "sim:CLIP.bvh",
            "the virtual LiDAR playing a BVH clip in a loop, after one second of empty room"),
-    Scheme("replay", "sensors.replay", None, "replay:SESSION.npz",
-           "a `movin simulate` session file at its recorded timing"),
+    Scheme("replay", "sensors.replay", None, "replay:SESSION.npz|RECORDING.mcap",
+           "a `movin simulate` session file (or, above this package, a recording) at its recorded timing"),
     Scheme("ros", "sensors.ros", "ros", "ros:BAG[#TOPIC]",
            "sensor_msgs/PointCloud2 from a ROS 1 .bag or a ROS 2 bag (.db3 / .mcap)"),
     Scheme("pcd", "sensors.pcd", None, "pcd:FOLDER",
@@ -75,13 +76,17 @@ def _examples() -> str:
     return ", ".join(s.syntax for s in SCHEMES.values())
 
 
-def open_source(spec: str, *, repair_clock: bool = True) -> Source:
-    """Open a SOURCE string. Raises ``SourceError`` (``MissingExtra`` when a library is missing)."""
+def open_source(spec: str, *, repair_clock: bool = True, opener: Callable[[str, str], Source] | None = None) -> Source:
+    """Open a SOURCE string. Raises ``SourceError`` (``MissingExtra`` when a library is missing).
+
+    ``opener`` replaces the scheme module's ``open`` (a layer above this package opening what
+    only it can read, as ``movin send`` does with recordings)."""
     scheme, arg = parse_source(spec)
-    module = _import(scheme, spec)
-    opener = getattr(module, "open", None)
-    if not callable(opener):
-        raise SourceError(f"{spec}: module {scheme.module} has no open(arg, name) function")
+    if opener is None:
+        module = _import(scheme, spec)
+        opener = getattr(module, "open", None)
+        if not callable(opener):
+            raise SourceError(f"{spec}: module {scheme.module} has no open(arg, name) function")
     try:
         source = opener(arg, spec)
     except ModuleNotFoundError as e:  # a library imported lazily inside open()

@@ -2,8 +2,9 @@
 
 Frames come at their recorded timestamps, once through (a sender or server loops by opening it
 again; ``sensors.clock`` keeps the clock going forward across the restart). Recordings
-(``.mcap``) are read by the server's recorder module, which sits above this package:
-``movin serve --source replay:REC.mcap`` and ``movin infer REC.mcap`` take them.
+(``.mcap``) are read by the server's recorder module, which sits above this package: ``movin
+serve --source replay:REC.mcap``, ``movin send replay:REC.mcap`` and ``movin infer REC.mcap`` open
+them there.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ class SessionSource:
             raise SourceError(f"{self.name}: no such file {str(path)!r}")
         if path.suffix != ".npz":
             raise SourceError(f"{self.name}: only session files (.npz) are replayed here; a recording "
-                              "(.mcap) plays with `movin serve --source replay:FILE.mcap` or `movin infer FILE.mcap`")
+                              "(.mcap) plays with movin serve --source, movin send or movin infer")
         try:
             with np.load(path, allow_pickle=False) as data:
                 missing = [k for k in SESSION_KEYS if k not in data.files]

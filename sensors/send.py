@@ -33,7 +33,7 @@ from urllib.parse import quote
 
 import numpy as np
 
-from sensors.base import SourceError
+from sensors.base import SensorFrame, SourceError, SourceStats
 
 QUEUE_FRAMES = 2
 BACKOFF_S = 0.25
@@ -312,6 +312,41 @@ def ingest_url(url: str, sensor: str) -> str:
     return f"{base}/ws/lidar/{quote(sensor, safe='')}"
 
 
+def _is_recording(spec: str) -> bool:
+    return spec.startswith("replay:") and spec.endswith(".mcap")
+
+
+class RecordingSource:
+    """A MOVIN recording's raw frames (``server.recorder``, which sits above ``sensors``, so the
+    command layer opens it) as a file source."""
+
+    live = False
+    rate_hz = 20.0
+
+    def __init__(self, path: str, name: str) -> None:
+        from server.recorder import RecordingError, iter_recording_frames, read_recording
+
+        self.name, self.path, self.stats = name, path, SourceStats()
+        self._iter = iter_recording_frames
+        try:
+            read_recording(path, points=False)
+        except (RecordingError, OSError, ValueError) as e:
+            raise SourceError(f"{name}: {e}") from None
+
+    def frames(self):
+        for timestamp, points in self._iter(self.path):
+            self.stats.packets += 1
+            self.stats.frames += 1
+            yield SensorFrame(points, float(timestamp))
+
+    def close(self) -> None:
+        pass
+
+
+def _recording(arg: str, name: str) -> RecordingSource:
+    return RecordingSource(arg, name)
+
+
 def send_parser() -> argparse.ArgumentParser:
     from sensors.registry import SCHEMES
 
@@ -345,7 +380,7 @@ def cmd_send(argv: list[str]) -> int:
         print(f"movin send: --sensor {args.sensor!r} does not match {SENSOR_NAME}", file=sys.stderr)
         return 2
     try:
-        source = open_source(args.source)
+        source = open_source(args.source, opener=_recording if _is_recording(args.source) else None)
     except SourceError as e:
         print(f"movin send: {e}", file=sys.stderr)
         return 2

@@ -124,6 +124,47 @@ def test_a_live_source_goes_out_as_movl_frames_with_the_devices_timestamps():
     assert sender.stats.dropped == 0 and sender.queue.dropped == 0
 
 
+def _collecting_server():
+    """A bare WebSocket server that decodes every MOVL frame it gets: (server, port, frames)."""
+    from websockets.sync.server import serve
+
+    from server.protocol import decode_lidar_frame
+
+    received = []
+
+    def handler(ws):
+        for message in ws:
+            received.append(decode_lidar_frame(message))
+
+    server = serve(handler, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, server.socket.getsockname()[1], received
+
+
+def test_send_replays_a_recording(tmp_path, capsys):
+    from sensors.send import cmd_send
+    from server.hub import FrameResult
+    from server.recorder import Recorder
+
+    rng = np.random.default_rng(3)
+    clouds = [rng.uniform(-2, 2, size=(20 + k, 3)).astype(np.float32) for k in range(8)]
+    recorder = Recorder(tmp_path / "r.mcap", SENSOR)
+    for k, points in enumerate(clouds):
+        recorder.offer(FrameResult(SENSOR, k, 50.0 + k / 20, points, None, None, None, {"total": 1.0}, "uncalibrated"))
+    recorder.stop()
+    server, port, received = _collecting_server()
+    with server:
+        assert cmd_send([f"replay:{tmp_path / 'r.mcap'}", "--to", f"ws://127.0.0.1:{port}", "--sensor", "x"]) == 0
+        deadline = time.monotonic() + 10
+        while len(received) < len(clouds) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        server.shutdown()
+    assert [len(f.points) for f in received] == [len(c) for c in clouds]
+    assert all(np.array_equal(f.points, c) for f, c in zip(received, clouds))
+    assert "sent 8, reconnects 0" in capsys.readouterr().out
+    assert cmd_send([f"replay:{tmp_path / 'absent.mcap'}", "--to", f"ws://127.0.0.1:{port}", "--sensor", "x"]) == 2
+
+
 def test_ingest_url_and_the_drop_oldest_queue():
     assert ingest_url("ws://host:8000", "a b") == "ws://host:8000/ws/lidar/a%20b"
     assert ingest_url("http://host:8000/", "s") == "ws://host:8000/ws/lidar/s"
