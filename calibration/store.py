@@ -132,6 +132,7 @@ class Calibration:
         missing = [k for k in _REQUIRED if k not in doc]
         if missing:
             raise CalibrationError(f"calibration document is missing keys {missing}")
+        _check_numbers(doc)
         if doc["format"] != FORMAT:
             raise CalibrationError(f"calibration 'format' is {doc['format']!r}, expected {FORMAT!r}")
         if doc["format_version"] != FORMAT_VERSION:
@@ -203,13 +204,65 @@ def atomic_write(path: Path, payload: bytes) -> None:
         raise
 
 
+# Accepted ranges of the numbers of a document (a value outside gets a CalibrationError naming it).
+# A document that loads must also run: a sensor 1e308 m away or a NaN margin would silently stop
+# every frame from finding the person.
+MAX_TRANSLATION_M = 1000.0
+_SENSOR_BOUNDS = {"h_fov_deg": (1e-3, 360.0), "v_fov_deg": (1e-3, 180.0), "rows": (1, 4096), "cols": (1, 4096),
+                  "rate_hz": (0.1, 1000.0), "max_range": (0.01, 1000.0), "min_range": (0.0, 1000.0)}
+_GROUND_BOUNDS = {"height": (-100.0, 100.0), "pitch": (-np.pi, np.pi), "roll": (-np.pi, np.pi),
+                  "rms": (0.0, 100.0), "n_inliers": (0, 2**63 - 1)}
+_BACKGROUND_PARAMS = {"beam": ("margin", "slope", "spread_k", "quantile"), "voxel": ("voxel_size", "margin", "slope")}
+_BACKGROUND_BOUNDS = {"margin": (0.0, 10.0), "slope": (0.0, 1.0), "spread_k": (0.0, 100.0), "quantile": (0.0, 1.0),
+                      "voxel_size": (1e-4, 10.0)}
+_BEAM_ARRAY_BOUNDS = {"range": (0.0, 1e4), "spread": (0.0, 1e4), "hit_fraction": (0.0, 1.0)}
+
+
+def _check_numbers(doc) -> None:
+    """Every number in the document finite and of float range, wherever it is: NaN, Infinity and
+    integers past float range (which ``json.loads`` accepts) are refused, naming where they are.
+    The inline background arrays are checked as arrays (``_check_background_arrays``): a beam that
+    never returned has an infinite background range."""
+    stack = [(doc, "")]
+    while stack:
+        value, where = stack.pop()
+        if where == "background.arrays":
+            continue
+        if isinstance(value, dict):
+            stack.extend((v, f"{where}.{k}" if where else str(k)) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((v, f"{where}[{i}]") for i, v in enumerate(value))
+        elif isinstance(value, float) and not np.isfinite(value):
+            raise CalibrationError(f"calibration {where!r} is non-finite ({value}): numbers must be finite")
+        elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > 2**63:
+            raise CalibrationError(f"calibration {where!r} is an integer out of range")
+
+
+def _in_range(value, bounds: tuple[float, float], key: str, *, integer: bool = False):
+    lo, hi = bounds
+    ok_type = not isinstance(value, bool) and isinstance(value, (int, np.integer) if integer else
+                                                        (int, float, np.integer, np.floating))
+    if not ok_type or not np.isfinite(value):
+        kind = "an integer" if integer else "a finite number"
+        raise CalibrationError(f"calibration {key!r} must be {kind}, got {str(value)[:40]}")
+    if not lo <= value <= hi:
+        raise CalibrationError(f"calibration {key!r} must be in [{lo:g}, {hi:g}], got {value!r}")
+    return value
+
+
 def _sensor_from(value) -> SensorSpec:
     if not isinstance(value, dict):
         raise CalibrationError(f"calibration 'sensor' {value!r} is not an object")
     try:
-        return SensorSpec.from_json(json.dumps(value))
+        spec = SensorSpec.from_json(json.dumps(value))
     except (TypeError, ValueError) as e:
         raise CalibrationError(f"calibration 'sensor' is invalid: {e}") from e
+    for name, bounds in _SENSOR_BOUNDS.items():
+        _in_range(getattr(spec, name), bounds, f"sensor.{name}", integer=name in ("rows", "cols"))
+    if not spec.min_range < spec.max_range:
+        raise CalibrationError(f"calibration 'sensor.min_range' {spec.min_range!r} is not below "
+                               f"'sensor.max_range' {spec.max_range!r}")
+    return spec
 
 
 def _matrix(value, shape: tuple[int, ...], key: str) -> np.ndarray:
@@ -228,6 +281,8 @@ def _transform_from(value) -> np.ndarray:
     T = _matrix(value, (4, 4), "T_world_sensor")
     if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=1e-9):
         raise CalibrationError(f"calibration 'T_world_sensor' last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
+    for i in range(3):
+        _in_range(float(T[i, 3]), (-MAX_TRANSLATION_M, MAX_TRANSLATION_M), f"T_world_sensor[{i}][3]")
     R = T[:3, :3]
     error = np.abs(R @ R.T - np.eye(3)).max()
     if error > 1e-6 or np.linalg.det(R) < 0:
@@ -249,11 +304,9 @@ def _ground_from(value, T: np.ndarray) -> GroundEstimate | None:
     plane = _matrix(value["plane"], (4,), "ground.plane")
     if abs(np.linalg.norm(plane[:3]) - 1.0) > 1e-6:
         raise CalibrationError(f"calibration 'ground.plane' normal {plane[:3].tolist()} is not unit length")
-    try:
-        scalars = {k: float(value[k]) for k in ("height", "pitch", "roll", "rms")}
-        n_inliers = int(value["n_inliers"])
-    except (TypeError, ValueError) as e:
-        raise CalibrationError(f"calibration 'ground' has a non-numeric entry: {e}") from e
+    scalars = {k: float(_in_range(value[k], _GROUND_BOUNDS[k], f"ground.{k}"))
+               for k in ("height", "pitch", "roll", "rms")}
+    n_inliers = int(_in_range(value["n_inliers"], _GROUND_BOUNDS["n_inliers"], "ground.n_inliers", integer=True))
     return GroundEstimate(plane=plane, T_world_sensor=T, n_inliers=n_inliers, **scalars)
 
 
@@ -302,7 +355,37 @@ def _background_from(value, sensor: SensorSpec, base_dir):
         raise CalibrationError(
             f"background arrays are of kind {str(arrays['kind'])!r}, the calibration says {value['kind']!r}"
         )
-    return background_from_arrays(arrays, sensor)
+    background = background_from_arrays(arrays, sensor)  # shapes and keys first, then the ranges
+    _check_background_arrays(arrays)
+    return background
+
+
+def _check_background_arrays(arrays: dict) -> None:
+    """The background's parameters and per-beam arrays in range (an npz can hold NaN as well as JSON)."""
+    kind = str(np.asarray(arrays["kind"]))
+    names = _BACKGROUND_PARAMS.get(kind)
+    if names is None or "params" not in arrays:
+        return  # background_from_arrays names what is wrong
+    try:
+        params = np.asarray(arrays["params"], dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise CalibrationError(f"calibration background params are not numeric: {e}") from e
+    for name, v in zip(names, params, strict=False):
+        _in_range(float(v), _BACKGROUND_BOUNDS[name], f"background.params.{name}")
+    for name, (lo, hi) in _BEAM_ARRAY_BOUNDS.items() if kind == "beam" else ():
+        if name not in arrays:
+            continue
+        try:
+            values = np.asarray(arrays[name], dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise CalibrationError(f"calibration background {name!r} is not numeric: {e}") from e
+        bad = ~(np.isfinite(values) & (values >= lo) & (values <= hi))
+        if name == "range":  # +inf: the beam never returned in the empty room, no background there
+            bad &= ~np.isposinf(values)
+        if bad.any():
+            i = int(np.flatnonzero(bad.reshape(-1))[0])
+            raise CalibrationError(f"calibration background {name!r}[{i}] is {values.reshape(-1)[i]}: "
+                                   f"must be finite and in [{lo:g}, {hi:g}]")
 
 
 def calibrate_empty_room(frames, spec: SensorSpec | None = None, **ground_params) -> Calibration:

@@ -33,9 +33,10 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
-from server import ingest, stream
+from server import ingest, stream, validation
 from server.auth import authorize_websocket, require_token
 from server.hub import Hub
+from server.limits import RequestGuard, body_limits
 from server.metrics import Metrics, labels
 from server.pipeline import Calibrator, Pipeline, load_estimator, make_smoother
 from server.protocol import PROTOCOL_VERSION, skeleton_message
@@ -206,7 +207,7 @@ class SensorInfo(BaseModel):
 
 
 class GroundRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     frames: int = Field(10, ge=1, le=200, description="How many of the most recent frames to use.")
     distance_threshold: float = Field(0.03, gt=0.0, le=0.5, description="RANSAC inlier distance, metres.")
     ransac_n: int = Field(3, ge=3, le=10)
@@ -214,7 +215,7 @@ class GroundRequest(BaseModel):
 
 
 class BackgroundRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     frames: int = Field(20, ge=1, le=400, description="How many of the next frames to capture.")
     kind: Literal["beam", "voxel"] = "beam"
     ground: bool = Field(False, description="Also estimate the ground from the same frames.")
@@ -302,6 +303,10 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
     app.state.settings = settings
     app.state.movin = server
     app.state.hub = server.hub
+    # The token and the body size are checked before a route reads the body (server.limits).
+    app.add_middleware(RequestGuard, token=settings.token, max_body_bytes=settings.max_body_bytes,
+                       limits=body_limits(settings))
+    validation.install(app)
     app.include_router(_api(server))
     _websockets(app, server)
     _install_outputs(app, server)

@@ -27,7 +27,7 @@ def _expected(app) -> str | None:
     return None if settings is None else settings.token
 
 
-def _presented(headers, query_params) -> str | None:
+def presented_token(headers, query_params) -> str | None:
     header = headers.get("authorization")
     if header:
         scheme, _, value = header.partition(" ")
@@ -47,14 +47,14 @@ def token_ok(expected: str | None, presented: str | None) -> bool:
 
 def require_token(request: Request) -> None:
     """FastAPI dependency: 401 unless the request carries the server's token (if one is set)."""
-    if not token_ok(_expected(request.app), _presented(request.headers, request.query_params)):
+    if not token_ok(_expected(request.app), presented_token(request.headers, request.query_params)):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "Unauthorized",
                             headers={"WWW-Authenticate": "Bearer"})
 
 
 async def authorize_websocket(websocket: WebSocket) -> bool:
     """True if the socket may proceed; otherwise accept, close with 1008 and return False."""
-    if token_ok(_expected(websocket.app), _presented(websocket.headers, websocket.query_params)):
+    if token_ok(_expected(websocket.app), presented_token(websocket.headers, websocket.query_params)):
         return True
     await websocket.accept()
     await websocket.close(code=WS_POLICY_VIOLATION)

@@ -2,7 +2,11 @@
 
 Per message: rate limit (a token bucket per connection), decode (``server.protocol``: binary
 ``MOVL`` or JSON text; large JSON frames are decoded on a worker thread so the event loop keeps
-serving the other sensors), submit to the session. A malformed frame is answered on the same socket
+serving the other sensors), submit to the session. JSON costs some 40 ms of CPU per MB, most of it
+holding the interpreter in one C call, which starves the other sessions' threads: a JSON frame over
+``max_json_bytes`` is refused unparsed (binary ``MOVL`` is for big frames), and each connection may
+have at most ``json_bytes_per_s`` of JSON parsed (a second token bucket, in characters); beyond it,
+frames are dropped unparsed like frames over the rate limit. A malformed frame is answered on the same socket
 with ``{"type": "error", "message": ...}`` naming what was wrong, counted, and the connection goes
 on. Messages larger than ``Settings.max_message_bytes`` never reach this code: the WebSocket layer
 refuses them unread and closes with 1009 (message too big).
@@ -37,12 +41,12 @@ class TokenBucket:
         self._tokens = float(burst)
         self._last = clock()
 
-    def take(self) -> bool:
+    def take(self, cost: float = 1.0) -> bool:
         now = self._clock()
         self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
         self._last = now
-        if self._tokens >= 1.0:
-            self._tokens -= 1.0
+        if self._tokens >= cost:
+            self._tokens -= cost
             return True
         return False
 
@@ -74,6 +78,7 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
     session.source, session.ingest_owner = "websocket", owner
     server.client_opened(sensor, "ingest")
     bucket = TokenBucket(settings.max_ingest_hz, settings.ingest_burst)
+    json_budget = TokenBucket(settings.json_bytes_per_s, max(settings.json_bytes_per_s, settings.max_json_bytes))
     rate_dropped, last_rate_error = 0, 0.0
     index = -1  # messages on this connection, for error reports
     try:
@@ -87,18 +92,22 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
                 await send_error(websocket, f"another connection took over sensor {sensor!r}")
                 await websocket.close(code=CLOSE_SUPERSEDED)
                 break
-            if not bucket.take():
+            over_json = _json_over_budget(message, json_budget, settings.max_json_bytes)
+            if over_json or not bucket.take():
                 rate_dropped += 1
                 session.frames_rejected += 1
                 server.metrics.inc("movin_frames_dropped_total", labels(sensor=sensor, reason="rate"))
                 if received - last_rate_error >= 1.0:  # one report a second, not one per frame
                     last_rate_error = received
-                    await send_error(websocket, f"rate limit: more than {settings.max_ingest_hz:g} frames/s "
-                                                f"(burst {settings.ingest_burst}); {rate_dropped} frames dropped "
-                                                "on this connection", frame=index)
+                    limit = (f"JSON budget: more than {settings.json_bytes_per_s} characters of JSON a second"
+                             " (send binary MOVL frames)" if over_json else
+                             f"rate limit: more than {settings.max_ingest_hz:g} frames/s "
+                             f"(burst {settings.ingest_burst})")
+                    await send_error(websocket, f"{limit}; {rate_dropped} frames dropped on this connection",
+                                     frame=index)
                 continue
             try:
-                frame = await _decode(message, settings.max_points)
+                frame = await _decode(message, settings.max_points, settings.max_json_bytes)
             except ProtocolError as e:
                 session.frames_rejected += 1
                 server.metrics.inc("movin_frames_dropped_total", labels(sensor=sensor, reason="invalid"))
@@ -114,13 +123,23 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
             session.source = None
 
 
-async def _decode(message: Any, max_points: int):
+def _json_over_budget(message: Any, budget: TokenBucket, max_json_bytes: int) -> bool:
+    """True if a JSON frame (within ``max_json_bytes``; larger ones are refused by ``_decode``) does
+    not fit the connection's JSON budget now; it is then dropped unparsed."""
+    text = message.get("text")
+    return text is not None and len(text) <= max_json_bytes and not budget.take(len(text))
+
+
+async def _decode(message: Any, max_points: int, max_json_bytes: int):
     data = message.get("bytes")
     if data is not None:
         return decode_lidar_frame(data, max_points=max_points)
     text = message.get("text")
     if text is None:
         raise ProtocolError("empty WebSocket message")
+    if len(text) > max_json_bytes:
+        raise ProtocolError(f"JSON frame of {len(text)} characters is over max_json_bytes ({max_json_bytes}): "
+                            "send frames this big as binary MOVL")
     if len(text) > THREAD_DECODE_BYTES:
         return await run_in_threadpool(decode_lidar_json, text, max_points=max_points)
     return decode_lidar_json(text, max_points=max_points)

@@ -78,9 +78,15 @@ def _setup(settings: Settings) -> None:
 
 
 def uvicorn_config(app: Any, settings: Settings, **overrides: Any) -> uvicorn.Config:
+    from server.limits import guarded_http_protocol
+
     options: dict[str, Any] = dict(
         host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
         ws_max_size=settings.max_message_bytes, ws_per_message_deflate=False, access_log=False,
+        # server.limits: a connection cap and a deadline for incomplete requests; pings close a
+        # WebSocket client that stops reading; at most 4 whole messages wait per connection.
+        http=guarded_http_protocol(settings.max_connections, settings.request_timeout_s),
+        ws_ping_interval=settings.client_timeout_s, ws_ping_timeout=settings.client_timeout_s, ws_max_queue=4,
     )
     options.update(overrides)
     return uvicorn.Config(app, **options)

@@ -31,12 +31,14 @@ METRICS = {
         MetricInfo("movin_frames_processed_total", "counter", "Frames that went through the pipeline."),
         MetricInfo("movin_frames_dropped_total", "counter",
                    "Frames dropped before the pipeline: reason=queue (inference behind, oldest "
-                   "dropped), rate (ingest rate limit), invalid (malformed frame)."),
+                   "dropped), rate (ingest rate limit or JSON budget), invalid (malformed frame)."),
         MetricInfo("movin_poses_total", "counter", "Pose frames produced (a person was found)."),
         MetricInfo("movin_pipeline_errors_total", "counter", "Frames whose pipeline raised."),
         MetricInfo("movin_client_frames_sent_total", "counter", "Pose messages sent to WebSocket clients."),
         MetricInfo("movin_client_frames_dropped_total", "counter",
                    "Pose messages dropped for WebSocket clients that read too slowly."),
+        MetricInfo("movin_clients_stalled_total", "counter",
+                   "Stream clients (kind=pose|points) closed because a message waited client_timeout_s."),
         MetricInfo("movin_stage_latency_seconds", "histogram",
                    "Per-stage latency: queue, segment, model, ik; total is ingest receipt to fan-out; "
                    "sent is ingest receipt to the pose written to a client's socket (one per client)."),

@@ -35,7 +35,7 @@ PROTOCOL_VERSION = 1
 # Ingest: sensor -> server.
 LIDAR_MAGIC = b"MOVL"
 LIDAR_HEADER = struct.Struct("<4sHHdI")  # magic, version, flags, timestamp s, point count
-DEFAULT_MAX_POINTS = 262_144  # a 128 x 2048 spinning LiDAR; the ML-X grid is 56 x 192 = 10 752
+DEFAULT_MAX_POINTS = 100_000  # Settings.max_points; the ML-X grid is 56 x 192 = 10 752
 
 # Stream: server -> client.
 POSE_MAGIC = b"MOVP"
@@ -106,19 +106,30 @@ def decode_lidar_frame(data: bytes | bytearray | memoryview, *, max_points: int 
 
 
 def decode_lidar_json(text: str | bytes, *, max_points: int = DEFAULT_MAX_POINTS) -> LidarFrame:
-    """Decode a JSON ingest frame ``{"timestamp": s, "points": [[x, y, z], ...]}``."""
+    """Decode a JSON ingest frame ``{"timestamp": s, "points": [[x, y, z], ...]}``.
+
+    Whatever the text, the result is a frame or a ``ProtocolError``: an integer past Python's digit
+    limit, nesting deeper than the parser's recursion limit, a number too large for a float.
+    """
+    try:
+        return _decode_lidar_json(text, max_points)
+    except RecursionError:
+        raise ProtocolError("bad JSON: nested too deeply") from None
+
+
+def _decode_lidar_json(text: str | bytes, max_points: int) -> LidarFrame:
     try:
         obj = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError, and the integer digit limit
         raise ProtocolError(f"bad JSON: {e}") from None
     if not isinstance(obj, dict):
         raise ProtocolError(f"JSON frame must be an object, got {type(obj).__name__}")
     for key in ("timestamp", "points"):
         if key not in obj:
-            raise ProtocolError(f"missing key {key!r} (keys present: {sorted(obj)})")
+            raise ProtocolError(f"missing key {key!r} (keys present: {sorted(obj)[:20]})")
     timestamp = obj["timestamp"]
-    if not _is_number(timestamp) or not math.isfinite(timestamp):
-        raise ProtocolError(f"timestamp must be a finite number, got {timestamp!r}")
+    if not _is_number(timestamp) or not _finite(timestamp):
+        raise ProtocolError(f"timestamp must be a finite number, got {_short(timestamp)}")
     points = obj["points"]
     if not isinstance(points, list):
         raise ProtocolError(f"points must be a list of [x, y, z], got {type(points).__name__}")
@@ -127,10 +138,21 @@ def decode_lidar_json(text: str | bytes, *, max_points: int = DEFAULT_MAX_POINTS
     for i, p in enumerate(points):
         if not isinstance(p, list) or len(p) != 3 or not all(_is_number(v) for v in p):
             raise ProtocolError(f"points[{i}] must be [x, y, z] numbers, got {_short(p)}")
-    with np.errstate(over="ignore"):  # beyond float32 range becomes inf, reported below
-        s_points = np.array(points, dtype=np.float32).reshape(len(points), 3)  # (N, 3)
+    try:
+        with np.errstate(over="ignore"):  # beyond float32 range becomes inf, reported below
+            s_points = np.array(points, dtype=np.float32).reshape(len(points), 3)  # (N, 3)
+    except OverflowError:  # an integer too large for any float
+        i = next(i for i, p in enumerate(points) if not all(_finite(v) for v in p))
+        raise ProtocolError(f"points[{i}] has a number out of range: {_short(points[i])}") from None
     _check_finite_points(s_points)
     return LidarFrame(timestamp=float(timestamp), points=s_points)
+
+
+def _finite(v: int | float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int beyond float range
+        return False
 
 
 def _check_finite_points(points: np.ndarray) -> None:
@@ -145,6 +167,8 @@ def _is_number(v: Any) -> bool:
 
 
 def _short(v: Any, limit: int = 60) -> str:
+    if isinstance(v, int) and v.bit_length() > 200:  # a repr of thousands of digits is no help
+        return f"an integer of about {int(v.bit_length() * 0.30103) + 1} digits"
     text = repr(v)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 

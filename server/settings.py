@@ -42,9 +42,17 @@ class Settings:
     vmc: str | None = None  # "HOST:PORT" for the VMC/OSC output (server.vmc)
     # Ingest limits.
     max_message_bytes: int = 4 * 1024 * 1024  # one WebSocket message; larger closes with 1009
-    max_points: int = 100_000  # per frame
+    max_points: int = 100_000  # per frame (= server.protocol.DEFAULT_MAX_POINTS, docs/protocol.md)
     max_ingest_hz: float = 60.0  # per connection, 3x the sensor's rate
     ingest_burst: int = 20
+    max_json_bytes: int = 1024 * 1024  # one JSON ingest frame; larger ones are answered unparsed (send MOVL)
+    json_bytes_per_s: int = 2 * 1024 * 1024  # JSON parsed per ingest connection; beyond, frames drop unparsed
+    # HTTP and connection limits (server.limits).
+    max_body_bytes: int = 64 * 1024  # a REST request body; larger gets 413 unread
+    max_calibration_bytes: int = 16 * 1024 * 1024  # the body of PUT .../calibration (inline background)
+    max_connections: int = 1024  # open TCP connections (HTTP and WebSocket); a new one beyond gets 503
+    request_timeout_s: float = 30.0  # a request's headers and body must arrive within this
+    client_timeout_s: float = 20.0  # WebSocket ping interval and timeout, and the deadline of one send
     # Queues.
     session_queue: int = 3  # frames waiting for the pipeline; the oldest is dropped beyond
     client_queue: int = 8  # poses waiting for one slow WebSocket client
@@ -64,11 +72,15 @@ class Settings:
         if not (self.source == "none" or self.source.startswith(("sim:", "replay:"))):
             raise ValueError(f"Settings: source must be none, sim:CLIP.bvh or replay:FILE, got {self.source!r}")
         for name in ("max_message_bytes", "max_points", "ingest_burst", "session_queue", "client_queue",
-                     "recent_frames", "lost_after", "torch_threads", "max_sensors"):
+                     "recent_frames", "lost_after", "torch_threads", "max_sensors", "max_json_bytes",
+                     "json_bytes_per_s", "max_body_bytes", "max_calibration_bytes", "max_connections"):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings: {name} must be >= 1, got {getattr(self, name)}")
         if not self.capture_timeout_s > 0:
             raise ValueError(f"Settings: capture_timeout_s must be > 0, got {self.capture_timeout_s}")
+        for name in ("request_timeout_s", "client_timeout_s"):
+            if not 0 < getattr(self, name) <= 3600:
+                raise ValueError(f"Settings: {name} must be in (0, 3600] s, got {getattr(self, name)}")
         if not self.max_ingest_hz > 0:
             raise ValueError(f"Settings: max_ingest_hz must be > 0, got {self.max_ingest_hz}")
         if self.token is not None and not self.token:

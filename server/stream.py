@@ -2,7 +2,8 @@
 
 Each client has its own bounded drop-oldest queue (``server.hub.AsyncQueueSubscriber``): a client
 that reads slowly (or never) loses its oldest poses, counted in
-``movin_client_frames_dropped_total``, and neither the pipeline nor the other clients wait for it.
+``movin_client_frames_dropped_total``, and neither the pipeline nor the other clients wait for it;
+one that does not read at all is closed (``server.limits.send_within`` and the WebSocket pings).
 A pose is encoded once per format however many clients receive it (``EncodeCache``).
 
 Frames without a pose (no person in view, sensor not calibrated) send nothing; ``seq`` gaps tell a
@@ -21,6 +22,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from model.rotations import quat_apply_one
 from server.hub import AsyncQueueSubscriber, FrameResult
+from server.limits import ClientStalled, close_stalled, send_within
 from server.metrics import labels
 from server.protocol import encode_binary, encode_json, pose_message
 
@@ -90,11 +92,14 @@ async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: s
             result = await sub.get()
             if result is None:  # the client went away (the reader closed the queue)
                 break
-            await _send(websocket, server.encode_cache.get(result, fmt))
+            await send_within(websocket, server.encode_cache.get(result, fmt), server.settings.client_timeout_s)
             server.metrics.inc("movin_client_frames_sent_total", lab)
             server.metrics.observe("movin_stage_latency_seconds", sent_lab, time.perf_counter() - result.received)
     except (WebSocketDisconnect, RuntimeError, OSError):
         pass  # the client went away mid-send
+    except ClientStalled:  # the one slow-client rule of every stream (server.limits)
+        server.metrics.inc("movin_clients_stalled_total", labels(sensor=sensor, kind="pose"))
+        await close_stalled(websocket, 1.0)
     finally:
         sub.close()
         server.hub.unsubscribe(handle)

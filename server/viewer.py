@@ -28,7 +28,8 @@ the pose stream against the server's (docs/viewer.md). Query parameters: ``max_p
 the background is thinned evenly, person points are always kept) and ``every`` (send every k-th
 frame, default 1). Text messages on the same socket are JSON: ``{"type": "hello", ...}`` first,
 ``{"type": "error", "message": ...}`` on a bad request. A slow page drops frames (two queued at
-most); the pipeline never waits for it.
+most); the pipeline never waits for it, and a page that does not read is closed like every stream
+client (``server.limits.send_within``).
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from server.hub import AsyncQueueSubscriber, FrameResult
+from server.limits import ClientStalled, close_stalled, send_within
+from server.metrics import labels
 from server.settings import SENSOR_NAME, valid_sensor_name
 
 log = logging.getLogger(__name__)
@@ -203,6 +206,7 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
     if server is not None:
         server.client_opened(sensor, "points")
     pose = _SensorPose(server, sensor)
+    timeout = server.settings.client_timeout_s if server is not None else 20.0
     await websocket.send_text(json.dumps({"type": "hello", "sensor": sensor, "format": "MOVC", "version": 1,
                                           "max_points": max_points, "every": every}))
     closed = asyncio.Event()
@@ -228,9 +232,13 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
                 break
             waiter.cancel()
             result = getter.result()
-            await websocket.send_bytes(encode_points(result, pose.get(result), max_points=max_points))
+            await send_within(websocket, encode_points(result, pose.get(result), max_points=max_points), timeout)
     except (WebSocketDisconnect, RuntimeError, ConnectionError):
         pass
+    except ClientStalled:  # the one slow-client rule of every stream (server.limits)
+        if server is not None:
+            server.metrics.inc("movin_clients_stalled_total", labels(sensor=sensor, kind="points"))
+        await close_stalled(websocket, 1.0)
     finally:
         queue.close()
         hub.unsubscribe(handle)

@@ -52,7 +52,8 @@ def _server(client_queue: int = 2):
     hub.set_skeleton_message(skeleton_message(s.names, s.parents, s.offsets, np.tile([0, 0, 0, 1.0], (22, 1))))
     opened: list = []
     return SimpleNamespace(
-        hub=hub, metrics=Metrics(), encode_cache=EncodeCache(), settings=SimpleNamespace(client_queue=client_queue),
+        hub=hub, metrics=Metrics(), encode_cache=EncodeCache(),
+        settings=SimpleNamespace(client_queue=client_queue, client_timeout_s=20.0),
         client_opened=lambda sensor, kind: opened.append(1), client_closed=lambda sensor, kind: opened.pop(),
         opened=opened, est=est)
 
