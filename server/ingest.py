@@ -5,11 +5,15 @@ Per message: rate limit (a token bucket per connection), decode (``server.protoc
 serving the other sensors), submit to the session. JSON costs some 40 ms of CPU per MB, most of it
 holding the interpreter in one C call, which starves the other sessions' threads: a JSON frame over
 ``max_json_bytes`` is refused unparsed (binary ``MOVL`` is for big frames), and each connection may
-have at most ``json_bytes_per_s`` of JSON parsed (a second token bucket, in characters); beyond it,
-frames are dropped unparsed like frames over the rate limit. A malformed frame is answered on the same socket
-with ``{"type": "error", "message": ...}`` naming what was wrong, counted, and the connection goes
-on. Messages larger than ``Settings.max_message_bytes`` never reach this code: the WebSocket layer
-refuses them unread and closes with 1009 (message too big).
+have at most ``json_bytes_per_s`` of JSON parsed (a second token bucket, in characters). A
+connection over its budget is not read until the budget has refilled: with at most a few messages
+queued in the WebSocket layer, TCP then slows its sender down to the budget, so a flood costs the
+server no more than the budget (dropping after the read would still pay for every read).
+
+A malformed frame is answered on the same socket with ``{"type": "error", "message": ...}`` naming
+what was wrong, counted, and the connection goes on. Messages larger than
+``Settings.max_message_bytes`` never reach this code: the WebSocket layer refuses them unread and
+closes with 1009 (message too big).
 
 One driver feeds a sensor at a time: a new connection for the same sensor takes over (the old one
 is closed with 4409), so a driver that reconnects after a network drop is not locked out by its own
@@ -18,6 +22,7 @@ half-dead socket. Sensors fed by an in-process source (``--source``, the demo) r
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from typing import Any
@@ -49,6 +54,12 @@ class TokenBucket:
             self._tokens -= cost
             return True
         return False
+
+    def delay(self, cost: float) -> float:
+        """Seconds until ``take(cost)`` can succeed (0.0: now); ``cost`` at most ``burst``."""
+        now = self._clock()
+        tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
+        return max(0.0, (cost - tokens) / self.rate)
 
 
 def error_message(message: str, **extra: Any) -> str:
@@ -92,20 +103,18 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
                 await send_error(websocket, f"another connection took over sensor {sensor!r}")
                 await websocket.close(code=CLOSE_SUPERSEDED)
                 break
-            over_json = _json_over_budget(message, json_budget, settings.max_json_bytes)
-            if over_json or not bucket.take():
+            if not bucket.take():
                 rate_dropped += 1
                 session.frames_rejected += 1
                 server.metrics.inc("movin_frames_dropped_total", labels(sensor=sensor, reason="rate"))
                 if received - last_rate_error >= 1.0:  # one report a second, not one per frame
                     last_rate_error = received
-                    limit = (f"JSON budget: more than {settings.json_bytes_per_s} characters of JSON a second"
-                             " (send binary MOVL frames)" if over_json else
-                             f"rate limit: more than {settings.max_ingest_hz:g} frames/s "
-                             f"(burst {settings.ingest_burst})")
-                    await send_error(websocket, f"{limit}; {rate_dropped} frames dropped on this connection",
-                                     frame=index)
+                    await send_error(websocket, f"rate limit: more than {settings.max_ingest_hz:g} frames/s "
+                                                f"(burst {settings.ingest_burst}); {rate_dropped} frames dropped "
+                                                "on this connection", frame=index)
                 continue
+            if await _pay_json(message, json_budget, settings.max_json_bytes):
+                received = time.perf_counter()  # it waited for the budget, not for the pipeline
             try:
                 frame = await _decode(message, settings.max_points, settings.max_json_bytes)
             except ProtocolError as e:
@@ -123,11 +132,17 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
             session.source = None
 
 
-def _json_over_budget(message: Any, budget: TokenBucket, max_json_bytes: int) -> bool:
-    """True if a JSON frame (within ``max_json_bytes``; larger ones are refused by ``_decode``) does
-    not fit the connection's JSON budget now; it is then dropped unparsed."""
+async def _pay_json(message: Any, budget: TokenBucket, max_json_bytes: int) -> bool:
+    """Charge a JSON frame (within ``max_json_bytes``; larger ones are refused by ``_decode``) to the
+    connection's budget, waiting (not reading) until it can pay. True if it had to wait."""
     text = message.get("text")
-    return text is not None and len(text) <= max_json_bytes and not budget.take(len(text))
+    if text is None or len(text) > max_json_bytes:
+        return False
+    waited = False
+    while not budget.take(len(text)):
+        waited = True
+        await asyncio.sleep(budget.delay(len(text)) + 1e-3)
+    return waited
 
 
 async def _decode(message: Any, max_points: int, max_json_bytes: int):

@@ -228,32 +228,34 @@ def test_request_guard_reads_no_body_without_the_token_and_stops_at_the_limit():
 # --- 2. JSON ingest cannot take the interpreter from other sensors ----------------------------------
 
 
-def test_token_bucket_charges_a_cost():
+def test_token_bucket_charges_a_cost_and_says_how_long_to_wait():
     now = [0.0]
     bucket = TokenBucket(1000, 2000, clock=lambda: now[0])
     assert bucket.take(1500) and not bucket.take(1000)
+    assert bucket.delay(1000) == pytest.approx(0.5)
     now[0] = 0.5  # 500 back: 1000 in the bucket
+    assert bucket.delay(1000) == 0.0
     assert bucket.take(1000) and not bucket.take(1)
 
 
-def test_json_over_the_size_limit_or_the_budget_is_dropped_unparsed(tmp_path, sc):
+def test_json_over_the_size_limit_is_refused_and_over_the_budget_waits(tmp_path, sc):
     points = sc.empty[1][:300].astype(np.float64).round(2)
     small = json.dumps({"timestamp": 1.0, "points": points.tolist()})  # ~7 KB
     assert 5000 < len(small) < 8000
-    with _server(tmp_path, max_json_bytes=8000, json_bytes_per_s=1000) as srv:
+    with _server(tmp_path, max_json_bytes=8000, json_bytes_per_s=10_000) as srv:
         with connect(f"{srv.ws_url}/ws/lidar/j") as ws:
             ws.send(json.dumps({"timestamp": 0.5, "points": sc.empty[1][:2000].tolist()}))  # > 8000
             error = json.loads(ws.recv(timeout=5))
             assert "over max_json_bytes (8000)" in error["message"] and "binary MOVL" in error["message"]
-            ws.send(small)  # within the size, the budget's burst (8000) pays for it
-            assert _wait(lambda: (_sensor(srv, "j") or {}).get("frames_processed") == 1)
-            for _ in range(3):  # 1000 characters a second refill: these three do not fit
+            t0 = time.monotonic()
+            for _ in range(4):  # the burst (10,000: one second) pays for one; 10,000 a second for the rest
                 ws.send(small)
-            error = json.loads(ws.recv(timeout=5))
-            assert error["message"].startswith("JSON budget") and "3 frames dropped" not in error["message"]
-            assert _wait(lambda: _sensor(srv, "j")["frames_rejected"] == 4)
+            assert _wait(lambda: (_sensor(srv, "j") or {}).get("frames_processed") == 4)
+            assert time.monotonic() - t0 >= (4 * len(small) - 10_000) / 10_000 - 0.05  # read no faster
+            info = _sensor(srv, "j")
+            assert info["frames_rejected"] == 1 and info["frames_dropped"] == 0  # slowed down, not dropped
             ws.send(_frame(sc.empty[0]))  # binary frames do not pay the JSON budget
-            assert _wait(lambda: _sensor(srv, "j")["frames_processed"] == 2)
+            assert _wait(lambda: _sensor(srv, "j")["frames_processed"] == 5)
 
 
 # --- 3. timeouts for incomplete requests, a cap on connections ------------------------------------
