@@ -17,10 +17,12 @@ Layout of ``calibration.json`` (``FORMAT_VERSION`` 1)::
 
 The background arrays live in a sibling ``.npz`` (10752 beams do not belong in hand-readable JSON);
 the JSON names it and carries its sha256, so a stale or swapped file is caught on load. ``to_dict``
-can also inline them (the REST API sends one document). Both files are written to a temporary file
-in the same folder and moved into place with ``os.replace``, the npz first, so a reader never sees
-a JSON that points at a missing or half-written npz. Everything is validated on load; each failure
-raises ``CalibrationError`` naming the offending key and value.
+can also inline them (the REST API sends one document; a non-finite entry, the infinite range of a
+beam that never returned, is written as the string ``"inf"``: JSON has no Infinity). Both files
+are written to a temporary file in the same folder and moved into place with ``os.replace``, the
+npz first, so a reader never sees a JSON that points at a missing or half-written npz. Everything
+is validated on load (every number finite and in its range); each failure raises
+``CalibrationError`` naming the offending key and value.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import math
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -109,7 +112,7 @@ class Calibration:
             background = {"kind": str(arrays["kind"])}
             if inline_background:
                 background["arrays"] = {
-                    k: {"dtype": str(v.dtype), "shape": list(v.shape), "data": v.ravel().tolist()}
+                    k: {"dtype": str(v.dtype), "shape": list(v.shape), "data": _inline_data(v)}
                     for k, v in arrays.items() if k != "kind"
                 }
         return {
@@ -188,6 +191,16 @@ class Calibration:
         except json.JSONDecodeError as e:
             raise CalibrationError(f"calibration file {str(path)!r} is not valid JSON: {e}") from e
         return cls.from_dict(doc, base_dir=path.parent)
+
+
+def _inline_data(values: np.ndarray) -> list:
+    """An array's entries for the JSON document; JSON has no Infinity, so a non-finite float (the
+    infinite range of a beam that never returned) is written as the string ``"inf"`` (``"-inf"``,
+    ``"nan"``), which ``np.asarray(..., dtype)`` reads back."""
+    data = values.ravel().tolist()
+    if values.dtype.kind == "f" and not np.isfinite(values).all():
+        data = [v if math.isfinite(v) else str(v) for v in data]
+    return data
 
 
 def atomic_write(path: Path, payload: bytes) -> None:

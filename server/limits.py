@@ -162,16 +162,31 @@ def guarded_http_protocol(max_connections: int, request_timeout_s: float) -> Any
 
     class GuardedHttpToolsProtocol(HttpToolsProtocol):
         _deadline: asyncio.TimerHandle | None = None
+        _refused = False
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             if len(self.connections) > max_connections:  # this one is counted already
                 self.logger.warning("refused a connection: %d open (max_connections %d)",
                                     len(self.connections) - 1, max_connections)
-                transport.write(refusal)
-                transport.close()
+                self._refused = True
+                # Answered once its request is in (a client reads the answer to what it sent, and
+                # closing with its request unread would reset the connection), or after a second.
+                self._deadline = self.loop.call_later(1.0, self._refuse)
                 return
             self._arm()
+
+        def data_received(self, data: bytes) -> None:
+            if self._refused:  # read and dropped, unparsed
+                self._refuse()
+                return
+            super().data_received(data)
+
+        def _refuse(self) -> None:
+            self._disarm()
+            if not self.transport.is_closing():
+                self.transport.write(refusal)
+                self.transport.close()
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._disarm()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, fields
@@ -65,6 +66,10 @@ class Settings:
     log_level: str = "info"
 
     def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"Settings: {f.name} must be a finite number, got {value}")
         if not (0 <= self.port <= 65535):
             raise ValueError(f"Settings: port must be 0..65535, got {self.port}")
         if not valid_sensor_name(self.source_sensor):

@@ -387,7 +387,26 @@ def test_put_calibration_with_nan_or_1e308_gets_422(tmp_path):
         r = httpx.put(f"{srv.url}/api/sensors/x/calibration", content=json.dumps(_document()).encode(),
                       headers={**AUTH, "content-type": "application/json"})
         assert r.status_code == 200, r.text
+        # Read back (beams that never returned have an infinite range: JSON has no Infinity), and
+        # written again unchanged.
+        r = httpx.get(f"{srv.url}/api/sensors/x/calibration")
+        assert r.status_code == 200, r.text
+        doc = r.json()
+        assert Calibration.from_dict(doc).background.range[0] == np.inf
+        r = httpx.put(f"{srv.url}/api/sensors/x/calibration", json=doc, headers=AUTH)
+        assert r.status_code == 200, r.text
+        r = httpx.get(f"{srv.url}/api/sensors/x/calibration?background=NaN")
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "background"]
     assert not errors.records
+
+
+@pytest.mark.parametrize("name", ["max_ingest_hz", "capture_timeout_s", "request_timeout_s", "client_timeout_s"])
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_settings_refuse_non_finite_numbers(name, value):
+    from server.settings import resolve
+
+    with pytest.raises(ValueError, match=name):
+        resolve(environ={f"MOVIN_{name.upper()}": value})
 
 
 # --- 5. JSON ingest frames that used to kill the connection ---------------------------------------
