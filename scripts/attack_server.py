@@ -93,14 +93,17 @@ class Server:
 
 
 def attack_bodies(port: int) -> dict:
-    """Two unauthenticated 50 MB PUT bodies at once: Content-Length and chunked."""
+    """Two unauthenticated 50 MB PUT bodies at once (Content-Length and chunked), then the same two
+    with the token (which the route's body limit, not the token, must stop)."""
     size = 50 * 2**20
     out = {}
 
     def one(kind: str) -> None:
         sock = socket.create_connection(("127.0.0.1", port))
         head = b"PUT /api/sensors/ref/calibration HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-        head += (f"Content-Length: {size}\r\n\r\n".encode() if kind == "content-length"
+        if kind.startswith("authenticated"):
+            head += f"Authorization: Bearer {TOKEN}\r\n".encode()
+        head += (f"Content-Length: {size}\r\n\r\n".encode() if kind.endswith("content-length")
                  else b"Transfer-Encoding: chunked\r\n\r\n")
         sock.sendall(head)
         chunk = b"[" * 65536
@@ -117,7 +120,7 @@ def attack_bodies(port: int) -> dict:
             except OSError:
                 break
             try:
-                payload = chunk if kind == "content-length" else b"10000\r\n" + chunk + b"\r\n"
+                payload = chunk if kind.endswith("content-length") else b"10000\r\n" + chunk + b"\r\n"
                 sock.setblocking(True)
                 sock.settimeout(1.0)
                 sock.sendall(payload)
@@ -138,11 +141,12 @@ def attack_bodies(port: int) -> dict:
         out[kind] = {"status": status, "body_bytes_sent": sent, "seconds": round(time.monotonic() - t0, 3)}
         sock.close()
 
-    threads = [threading.Thread(target=one, args=(k,)) for k in ("content-length", "chunked")]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    for pair in (("content-length", "chunked"), ("authenticated content-length", "authenticated chunked")):
+        threads = [threading.Thread(target=one, args=(k,)) for k in pair]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
     return out
 
 
@@ -347,7 +351,7 @@ async def run(srv: Server, args) -> dict:
     proc = run_attack("bodies", srv.port)
     m = await measure(ref, srv, 3.0, proc)
     report["bodies"] = {**m, "attack": attack_result(proc)}
-    print("two 50 MB unauthenticated bodies", report["bodies"], flush=True)
+    print("two 50 MB unauthenticated bodies, then two with the token", report["bodies"], flush=True)
 
     for n_points, label in ((95_000, "json_95000_points"), (args.json_points, f"json_{args.json_points}_points")):
         proc = run_attack("json", srv.port, str(n_points), str(args.seconds))

@@ -240,8 +240,13 @@ async def send_within(websocket: Any, payload: str | bytes, timeout: float) -> N
         raise ClientStalled(f"a message waited {timeout:g} s for the client to read") from None
 
 
-async def close_stalled(websocket: Any, timeout: float) -> None:
-    """Close a stalled client: a close frame if it still fits, else the transport goes when it times out."""
+async def close_stalled(websocket: Any, metrics: Any, sensor: str, kind: str, timeout: float = 1.0) -> None:
+    """Count (``movin_clients_stalled_total``) and close a stalled client: a close frame if it still
+    fits within ``timeout``, else the WebSocket layer drops the connection when its own timeout ends."""
+    if metrics is not None:
+        from server.metrics import labels
+
+        metrics.inc("movin_clients_stalled_total", labels(sensor=sensor, kind=kind))
     try:
         await asyncio.wait_for(websocket.close(code=WS_POLICY_VIOLATION, reason="client does not read"), timeout)
     except (asyncio.TimeoutError, RuntimeError, OSError):

@@ -98,8 +98,7 @@ async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: s
     except (WebSocketDisconnect, RuntimeError, OSError):
         pass  # the client went away mid-send
     except ClientStalled:  # the one slow-client rule of every stream (server.limits)
-        server.metrics.inc("movin_clients_stalled_total", labels(sensor=sensor, kind="pose"))
-        await close_stalled(websocket, 1.0)
+        await close_stalled(websocket, server.metrics, sensor, "pose")
     finally:
         sub.close()
         server.hub.unsubscribe(handle)

@@ -50,8 +50,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.limits import ClientStalled, close_stalled, send_within
-from server.metrics import labels
-from server.settings import SENSOR_NAME, valid_sensor_name
+from server.settings import SENSOR_NAME, Settings, valid_sensor_name
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +205,7 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
     if server is not None:
         server.client_opened(sensor, "points")
     pose = _SensorPose(server, sensor)
-    timeout = server.settings.client_timeout_s if server is not None else 20.0
+    timeout = (server.settings if server is not None else Settings).client_timeout_s
     await websocket.send_text(json.dumps({"type": "hello", "sensor": sensor, "format": "MOVC", "version": 1,
                                           "max_points": max_points, "every": every}))
     closed = asyncio.Event()
@@ -236,9 +235,7 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
     except (WebSocketDisconnect, RuntimeError, ConnectionError):
         pass
     except ClientStalled:  # the one slow-client rule of every stream (server.limits)
-        if server is not None:
-            server.metrics.inc("movin_clients_stalled_total", labels(sensor=sensor, kind="points"))
-        await close_stalled(websocket, 1.0)
+        await close_stalled(websocket, None if server is None else server.metrics, sensor, "points")
     finally:
         queue.close()
         hub.unsubscribe(handle)

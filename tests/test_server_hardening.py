@@ -262,7 +262,7 @@ def test_json_over_the_size_limit_is_refused_and_over_the_budget_waits(tmp_path,
 
 
 def test_requests_that_never_complete_are_closed(tmp_path):
-    with _server(tmp_path, token=TOKEN, request_timeout_s=1.0) as srv:
+    with _server(tmp_path, token=TOKEN, request_timeout_s=1.0) as srv, _Errors() as errors:
         headers_never_end = _raw(srv)
         headers_never_end.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\nX-Slow: ")
         body_never_arrives = _raw(srv)
@@ -278,6 +278,7 @@ def test_requests_that_never_complete_are_closed(tmp_path):
             for _ in range(3):
                 assert client.get("/api/health").status_code == 200
                 time.sleep(0.5)
+    assert not errors.records
 
 
 def test_over_the_connection_cap_a_new_client_is_refused_and_sensors_go_on(tmp_path, sc):
