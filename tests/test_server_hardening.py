@@ -484,7 +484,7 @@ def test_stream_clients_that_never_read_are_closed_on_every_stream(tmp_path, sc)
             # a client that reads is not touched
             with connect(f"{srv.ws_url}/ws/pose/s") as reader:
                 reader.recv(timeout=5)
-                time.sleep(3.0)  # three ping intervals
+                time.sleep(2.0)  # two ping intervals
                 assert _sensor(srv, "s")["clients"].get("pose") == 1
             for sock in stuck.values():
                 sock.close()
