@@ -2,10 +2,18 @@
 
 Per message: rate limit (a token bucket per connection), decode (``server.protocol``: binary
 ``MOVL`` or JSON text; large JSON frames are decoded on a worker thread so the event loop keeps
-serving the other sensors), submit to the session. A malformed frame is answered on the same socket
-with ``{"type": "error", "message": ...}`` naming what was wrong, counted, and the connection goes
-on. Messages larger than ``Settings.max_message_bytes`` never reach this code: the WebSocket layer
-refuses them unread and closes with 1009 (message too big).
+serving the other sensors), submit to the session. JSON costs some 40 ms of CPU per MB, most of it
+holding the interpreter in one C call, which starves the other sessions' threads: a JSON frame over
+``max_json_bytes`` is refused unparsed (binary ``MOVL`` is for big frames), and each connection may
+have at most ``json_bytes_per_s`` of JSON parsed (a second token bucket, in characters). A
+connection over its budget is not read until the budget has refilled: with at most a few messages
+queued in the WebSocket layer, TCP then slows its sender down to the budget, so a flood costs the
+server no more than the budget (dropping after the read would still pay for every read).
+
+A malformed frame is answered on the same socket with ``{"type": "error", "message": ...}`` naming
+what was wrong, counted, and the connection goes on. Messages larger than
+``Settings.max_message_bytes`` never reach this code: the WebSocket layer refuses them unread and
+closes with 1009 (message too big).
 
 One driver feeds a sensor at a time: a new connection for the same sensor takes over (the old one
 is closed with 4409), so a driver that reconnects after a network drop is not locked out by its own
@@ -14,6 +22,7 @@ half-dead socket. Sensors fed by an in-process source (``--source``, the demo) r
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from typing import Any
@@ -37,14 +46,20 @@ class TokenBucket:
         self._tokens = float(burst)
         self._last = clock()
 
-    def take(self) -> bool:
+    def take(self, cost: float = 1.0) -> bool:
         now = self._clock()
         self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
         self._last = now
-        if self._tokens >= 1.0:
-            self._tokens -= 1.0
+        if self._tokens >= cost:
+            self._tokens -= cost
             return True
         return False
+
+    def delay(self, cost: float) -> float:
+        """Seconds until ``take(cost)`` can succeed (0.0: now); ``cost`` at most ``burst``."""
+        now = self._clock()
+        tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
+        return max(0.0, (cost - tokens) / self.rate)
 
 
 def error_message(message: str, **extra: Any) -> str:
@@ -74,6 +89,7 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
     session.source, session.ingest_owner = "websocket", owner
     server.client_opened(sensor, "ingest")
     bucket = TokenBucket(settings.max_ingest_hz, settings.ingest_burst)
+    json_budget = TokenBucket(settings.json_bytes_per_s, max(settings.json_bytes_per_s, settings.max_json_bytes))
     rate_dropped, last_rate_error = 0, 0.0
     index = -1  # messages on this connection, for error reports
     try:
@@ -97,8 +113,10 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
                                                 f"(burst {settings.ingest_burst}); {rate_dropped} frames dropped "
                                                 "on this connection", frame=index)
                 continue
+            if await _pay_json(message, json_budget, settings.max_json_bytes):
+                received = time.perf_counter()  # it waited for the budget, not for the pipeline
             try:
-                frame = await _decode(message, settings.max_points)
+                frame = await _decode(message, settings.max_points, settings.max_json_bytes)
             except ProtocolError as e:
                 session.frames_rejected += 1
                 server.metrics.inc("movin_frames_dropped_total", labels(sensor=sensor, reason="invalid"))
@@ -114,13 +132,29 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
             session.source = None
 
 
-async def _decode(message: Any, max_points: int):
+async def _pay_json(message: Any, budget: TokenBucket, max_json_bytes: int) -> bool:
+    """Charge a JSON frame (within ``max_json_bytes``; larger ones are refused by ``_decode``) to the
+    connection's budget, waiting (not reading) until it can pay. True if it had to wait."""
+    text = message.get("text")
+    if text is None or len(text) > max_json_bytes:
+        return False
+    waited = False
+    while not budget.take(len(text)):
+        waited = True
+        await asyncio.sleep(budget.delay(len(text)) + 1e-3)
+    return waited
+
+
+async def _decode(message: Any, max_points: int, max_json_bytes: int):
     data = message.get("bytes")
     if data is not None:
         return decode_lidar_frame(data, max_points=max_points)
     text = message.get("text")
     if text is None:
         raise ProtocolError("empty WebSocket message")
+    if len(text) > max_json_bytes:
+        raise ProtocolError(f"JSON frame of {len(text)} characters is over max_json_bytes ({max_json_bytes}): "
+                            "send frames this big as binary MOVL")
     if len(text) > THREAD_DECODE_BYTES:
         return await run_in_threadpool(decode_lidar_json, text, max_points=max_points)
     return decode_lidar_json(text, max_points=max_points)
