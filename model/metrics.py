@@ -4,9 +4,14 @@ Definitions (docs/evaluation.md says the same at more length). F frames, J joint
 
     joint set     every joint but `joint_Root` (static at the origin) and `Hips` (the pelvis,
                   reported on its own): 20 joints of the Bandai skeleton, leaves included.
-    c_ positions  world joint positions minus the pelvis position (the root fixed at the origin,
-                  the world orientation kept), metres.
+    c_ positions  joint positions in the pelvis' frame, as the authors' evaluation code computes
+                  them (`compute_world_transform(fix_root=True)`: the pelvis' whole world
+                  transform, rotation and translation, set to identity before forward
+                  kinematics), so the facing does not enter; metres.
+    h_ positions  world joint positions minus the pelvis position (the pelvis at the origin, the
+                  world orientation kept): a wrong facing counts on every joint; metres.
     joint_pos_cm       mean over frames and the joint set of |c_pred - c_gt|, cm          (MJPE)
+    joint_pos_heading_cm  the same with h_ positions, cm (stricter; not the paper's)     (MJPE-h)
     joint_rot_deg      mean basis-angle error of the local rotations, degrees            (MJRE)
     joint_lin_vel_cm   mean |dc_pred - dc_gt|, dc[t] = c[t] - c[t-1], cm per frame        (MJLVE)
     joint_ang_vel_deg  mean basis-angle error of W[t] = R[t] R[t-1]^T (local R), degrees per frame (MJAVE)
@@ -62,6 +67,7 @@ PAPER_ROWS: dict[str, dict[str, float]] = {
 # (key, header, format) in table order
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("joint_pos_cm", "MJPE cm", "{:.2f}"),
+    ("joint_pos_heading_cm", "MJPE-h cm", "{:.2f}"),
     ("joint_rot_deg", "MJRE °", "{:.2f}"),
     ("joint_lin_vel_cm", "MJLVE cm", "{:.2f}"),
     ("joint_ang_vel_deg", "MJAVE °", "{:.2f}"),
@@ -191,20 +197,24 @@ class MetricAccumulator:
         v3 = valid[3:] & valid[2:-1] & valid[1:-2] & valid[:-3]  # jitter terms
         js = self.joints
 
-        # Positions with the root fixed.
-        c_p = p["positions"] - p["positions"][:, self.pelvis : self.pelvis + 1]  # (F, J, 3)
-        c_g = g["positions"] - g["positions"][:, self.pelvis : self.pelvis + 1]
-        pos_err = np.linalg.norm(c_p - c_g, axis=-1)[:, js]  # (F, Js)
-        self._add("joint_pos_cm", pos_err[valid] * CM)
-        self._add("pelvis_pos_cm", np.linalg.norm(p["root"] - g["root"], axis=-1)[valid] * CM)
-
         # Rotations: local for the joints, global for the pelvis.
         r_p = matrix_from_quat(quat_normalize(p["rotations"]))  # (F, J, 3, 3)
         r_g = matrix_from_quat(quat_normalize(g["rotations"]))
-        rot_err = basis_angle_error(r_p, r_g)[:, js]  # (F, Js)
-        self._add("joint_rot_deg", rot_err[valid] * DEG)
         pr_p = matrix_from_quat(quat_normalize(_global_rotation(self.skeleton, p["rotations"], self.pelvis)))
         pr_g = matrix_from_quat(quat_normalize(_global_rotation(self.skeleton, g["rotations"], self.pelvis)))
+
+        # Positions with the root fixed: the pelvis at the origin (h_), and its rotation undone too (c_).
+        h_p = p["positions"] - p["positions"][:, self.pelvis : self.pelvis + 1]  # (F, J, 3)
+        h_g = g["positions"] - g["positions"][:, self.pelvis : self.pelvis + 1]
+        c_p = np.einsum("fba,fjb->fja", pr_p, h_p)  # R_pelvis^T h, (F, J, 3)
+        c_g = np.einsum("fba,fjb->fja", pr_g, h_g)
+        pos_err = np.linalg.norm(c_p - c_g, axis=-1)[:, js]  # (F, Js)
+        self._add("joint_pos_cm", pos_err[valid] * CM)
+        self._add("joint_pos_heading_cm", np.linalg.norm(h_p - h_g, axis=-1)[:, js][valid] * CM)
+        self._add("pelvis_pos_cm", np.linalg.norm(p["root"] - g["root"], axis=-1)[valid] * CM)
+
+        rot_err = basis_angle_error(r_p, r_g)[:, js]  # (F, Js)
+        self._add("joint_rot_deg", rot_err[valid] * DEG)
         self._add("pelvis_rot_deg", basis_angle_error(pr_p, pr_g)[valid] * DEG)
 
         if F >= 2:

@@ -119,8 +119,10 @@ def test_velocity_errors():
     gt = _motion(F)
     pred = _copy(gt)
     # a joint that drifts 1 cm per frame away from the truth: velocity error 1 cm/frame
+    # (in the pelvis' frame, where the authors' metric measures positions)
     j = SK.index("Hand_R")
-    pred["positions"][:, j] += np.arange(F)[:, None] * np.array([0.01, 0.0, 0.0])
+    r_pelvis = matrix_from_quat(quat_mul(gt["rotations"][:, 0], gt["rotations"][:, HIPS]))  # (F, 3, 3)
+    pred["positions"][:, j] += np.einsum("fab,fb->fa", r_pelvis, np.arange(F)[:, None] * np.array([0.01, 0.0, 0.0]))
     m = compute_metrics(pred, gt)
     assert m["joint_lin_vel_cm"] == pytest.approx(1.0 / 20)
     # a still pelvis predicted spinning 2° a frame about z: W_pred = Rz(2°), W_gt = I -> 2°
@@ -152,6 +154,7 @@ def test_jitter_zero_for_constant_velocity_and_known_for_a_cubic():
     gt = _motion(F)
     # constant velocity in the pelvis frame: every joint moves linearly, third difference 0
     lin = _copy(gt)
+    lin["rotations"][:, HIPS] = gt["rotations"][0, HIPS]  # a pelvis frame that does not turn
     t = np.arange(F)[:, None, None]
     lin["positions"] = gt["positions"][:1] + t * np.linspace(0.0, 0.02, J)[None, :, None]
     lin["positions"][:, HIPS] = gt["positions"][0, HIPS] + 0.0 * t[:, 0]
@@ -256,3 +259,31 @@ def test_stack_frames_round_trips_pose_frames():
         np.testing.assert_array_equal(stacked[key], gt[key])
     with pytest.raises(ValueError, match="no frames"):
         stack_frames([])
+
+
+def test_joint_position_error_ignores_the_facing_as_the_authors_code_does():
+    """MJPE sets the pelvis' whole world transform to identity (fix_root=True in the authors'
+    evaluation): a prediction turned 90° about the vertical scores 0 there and only in MJPE-h."""
+    gt = _motion()
+    pred = _copy(gt)
+    yaw = quat_from_axis_angle(np.array([0.0, np.pi / 2, 0.0]))
+    pred["rotations"][:, HIPS] = quat_mul(yaw[None], gt["rotations"][:, HIPS])
+    pos, _ = forward_kinematics(SK.parents, _l_trans(gt), pred["rotations"])
+    pred["positions"] = pos
+    m = compute_metrics(pred, gt)
+    assert m["joint_pos_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert m["joint_pos_heading_cm"] > 10.0
+    assert m["joint_lin_vel_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert m["pelvis_rot_deg"] > 30.0  # the facing is wrong, and the pelvis' own error says so
+    # and a bent elbow counts in both
+    pred2 = _copy(gt)
+    pred2["positions"][:, SK.index("Hand_L")] += np.array([0.0, 0.1, 0.0])
+    m2 = compute_metrics(pred2, gt)
+    assert m2["joint_pos_cm"] == pytest.approx(0.5) and m2["joint_pos_heading_cm"] == pytest.approx(0.5)
+
+
+def _l_trans(d):
+    F = len(d["positions"])
+    l_trans = np.broadcast_to(SK.offsets, (F, J, 3)).copy()
+    l_trans[:, HIPS] = d["root_positions"]
+    return l_trans
