@@ -1,6 +1,5 @@
-"""`movin dataset` and `movin train`."""
+"""`movin train` (`movin dataset` is `evaluation.dataset`)."""
 
-from model.dataset import cmd_dataset
 from model.train import cmd_train
 
-__all__ = ["cmd_dataset", "cmd_train"]
+__all__ = ["cmd_train"]

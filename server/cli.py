@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("sim.cli", "Simulate a LiDAR session from a BVH clip."),
     "calibrate": ("calibration.cli", "Calibrate ground plane and background from a session."),
     "segment": ("calibration.cli", "Segment the person in every frame of a session."),
-    "dataset": ("model.cli", "Build the training cache from BVH clips."),
+    "dataset": ("evaluation.dataset", "Build the training cache from BVH clips."),
     "train": ("model.cli", "Train the MOVIN model."),
     "infer": ("server.offline", "Run the live pipeline offline on a session or recording, write BVH."),
     "evaluate": ("server.offline", "Evaluate on the test split; tables like the paper's."),

@@ -240,10 +240,11 @@ def cmd_bench(argv: list[str]) -> int:
 # ---- evaluate ---------------------------------------------------------------------------
 
 
-def _test_clips(motion_dir: Path) -> list[Path]:
-    from model.dataset import find_clips
+def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> list[Path]:
+    from evaluation.dataset import find_clips
+    from model.splits import evaluation_clips
 
-    return find_clips(motion_dir, REPO / "data")["test"]
+    return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
 
 
 def _estimate_live(pipe, segs: list) -> list:
@@ -264,7 +265,7 @@ def _estimate_live(pipe, segs: list) -> list:
     return poses
 
 
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0) -> dict:
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original") -> dict:
     """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}."""
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
@@ -280,7 +281,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     motion = read_bvh(clip, fps=20)
     if max_frames:
         motion = motion.slice(0, max_frames)
-    session = simulate_session(motion, seed=seed, empty_frames=10, body="original")
+    session = simulate_session(motion, seed=seed, empty_frames=10, body=body)
     off = session["frame_offsets"]
     frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
     n_empty = int(session["empty_frames"])
@@ -329,7 +330,13 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
 
 def cmd_evaluate(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
-    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: the test split of the shared data)")
+    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: --split's side of the shared data)")
+    ap.add_argument("--split", choices=("clip", "style", "content"), default="clip",
+                    help="held-out clips, whole held-out styles, or whole held-out kinds of motion (model.splits)")
+    ap.add_argument("--side", choices=("val", "test"), default="test",
+                    help="choose checkpoints and settings on val; report test once")
+    ap.add_argument("--body", choices=("auto", "original", "random"), default="auto",
+                    help="performer's body: auto is the clip's own for --split clip, random bodies otherwise")
     ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
     ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
     ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
@@ -345,7 +352,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
     from model.runtime import PoseEstimator
 
-    clips = [Path(p) for p in args.bvh] if args.bvh else _test_clips(args.motion)
+    clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
+    body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
     if args.max_clips:
         clips = clips[: args.max_clips]
     if not clips:
@@ -371,7 +379,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     missing = dict.fromkeys(estimators, 0)
     total = 0
     for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames)
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body)
         total += len(res["gt"]["root"])
         for row, pred in res["pred"].items():
             # Frames before the first detection have no pose: they are counted, not scored.
@@ -384,7 +392,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     for row in rows:
         print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
     if args.json:
-        doc = {"clips": [c.name for c in clips], "rows": rows}
+        doc = {"split": None if args.bvh else args.split, "side": None if args.bvh else args.side, "body": body,
+               "clips": [c.name for c in clips], "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
     if args.plot:
         plot_per_joint(rows, args.plot)

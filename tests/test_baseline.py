@@ -168,8 +168,8 @@ def test_mean_pose_removes_heading_and_averages():
 @pytest.mark.dataset
 def test_baseline_on_a_simulated_session(shared_clips):
     """The whole live path on a simulated walk: the baseline finds the person and is scored."""
+    from evaluation.dataset import calibrate_and_segment, to_calibrated_world
     from model.config import MovinConfig
-    from model.dataset import calibrate_and_segment, to_calibrated_world
     from model.metrics import compute_metrics
     from sim.session import simulate_session
 

@@ -6,16 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from evaluation.dataset import build_sequence
 from model.config import MovinConfig
-from model.dataset import build_sequence, split_of
 from model.features import decode_pose
 
 ASSETS = Path(__file__).resolve().parents[1] / "sim" / "assets"
 CLIP = ASSETS / "dataset-1_walk_normal_001.bvh"
-
-
-def test_split_is_by_clip_index():
-    assert [split_of(i) for i in range(11)] == ["test"] + ["train"] * 4 + ["val"] + ["train"] * 4 + ["test"]
 
 
 @pytest.fixture(scope="module")

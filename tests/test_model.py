@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from evaluation.dataset import frame_centroids, point_cache
 from model.bvh import read_bvh
 from model.config import G_DIM, LOCAL_JOINTS, X_DIM, MovinConfig
 from model.cvae import MovinCVAE
-from model.dataset import frame_centroids, point_cache
 from model.features import decode_pose, pose_features
 from model.global_mlp import GlobalDeMLP, GlobalMLP
 from model.moe_decoder import MoEDecoder

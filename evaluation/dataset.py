@@ -1,10 +1,14 @@
 """`movin dataset`: BVH clips -> simulated sessions -> the live calibration and segmentation ->
 a training cache of shards with the paper's features and precomputed point groupings.
 
-Split (by clip, never by frame): clips are sorted by file name within each archive; clip i goes
-to `test` when i % 10 == 0, to `val` when i % 10 == 5, else to `train`. Test clips are never
-used for training or model selection. The cache is resumable: each (clip, variation) shard is
-written atomically and skipped when it exists.
+Splits (`model.splits`): by clip, by whole style and by whole kind of motion; only the clip
+split's training side is ever built for training (`train/`), its validation side into `val/`.
+The held-out styles and contents are never simulated here. Each training clip gives
+`--variations` sessions: the first as captured (on the clip's own body for every other clip),
+the others on random bodies (`sim.body.SHAPE_RANGES`), every second one mirrored left-right
+(`model.augment.mirror_motion`) and half of them time-warped to 0.6-1.6 times the speed
+(`model.augment.time_warp`); sensor 1.5-6 m away at 0.5-2.5 m height. The cache is resumable:
+each (clip, variation) shard is written atomically and skipped when it exists.
 """
 
 from __future__ import annotations
@@ -19,16 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
+from model.augment import mirror_motion, time_warp
 from model.bvh import read_bvh
 from model.config import MovinConfig
 from model.features import pose_features
 from model.pointops import precompute_groups
 from model.rotations import quat_from_matrix, quat_mul
 from model.skeleton import bandai_skeleton
+from model.splits import partition
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MOTION = REPO.parent / "shared" / "motion" / "bandai-namco"
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test")  # the cache's folders: the clip split's sides
 
 
 def hash_index(name: str) -> int:
@@ -36,13 +42,10 @@ def hash_index(name: str) -> int:
     return sum(name.encode()) % 9973
 
 
-def split_of(index: int) -> str:
-    return "test" if index % 10 == 0 else "val" if index % 10 == 5 else "train"
-
-
-def find_clips(motion_dir: Path, unpack_dir: Path) -> dict[str, list[Path]]:
-    """All clips of the shared archives (unpacked into `unpack_dir` once), by split."""
-    out: dict[str, list[Path]] = {s: [] for s in SPLITS}
+def find_clips(motion_dir: Path, unpack_dir: Path) -> dict[tuple[str, str], list[Path]]:
+    """All clips of the shared archives (unpacked into `unpack_dir` once) -> {(split, side): clips}
+    (`model.splits.partition`)."""
+    per_archive: list[list[Path]] = []
     archives = sorted(Path(motion_dir).glob("*.tar.gz"))
     if not archives:
         raise FileNotFoundError(f"no motion archives (*.tar.gz) in {motion_dir}")
@@ -55,9 +58,8 @@ def find_clips(motion_dir: Path, unpack_dir: Path) -> dict[str, list[Path]]:
                 members = [m for m in tar.getmembers() if m.name.endswith((".bvh", ".json", ".txt"))]
                 tar.extractall(unpack_dir, members=members, filter="data")
             found = sorted(unpack_dir.glob(f"*{name.split('-subset')[0].split('dataset')[1]}/data/*.bvh"))
-        for i, clip in enumerate(found):
-            out[split_of(i)].append(clip)
-    return out
+        per_archive.append(found)
+    return partition(per_archive)
 
 
 def to_calibrated_world(T_cal_clip: np.ndarray, root_positions: np.ndarray, rotations: np.ndarray):
@@ -140,14 +142,35 @@ def point_cache(sampled: np.ndarray, valid: np.ndarray, centroids: np.ndarray, c
     return out
 
 
-def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig) -> dict:
+@dataclass(frozen=True)
+class Variation:
+    """How one training session of a clip differs from the clip as captured."""
+
+    body: str = "original"  # "original" or "random"
+    mirror: bool = False
+    speed: float = 1.0
+
+    @classmethod
+    def draw(cls, clip: Path, v: int, rng: np.random.Generator) -> Variation:
+        if v == 0:  # as captured; every other clip on a random body
+            return cls("random" if hash_index(clip.name) % 2 else "original")
+        speed = float(rng.uniform(0.6, 1.6)) if rng.uniform() < 0.5 else 1.0
+        return cls("random", mirror=v % 2 == 1, speed=speed)
+
+
+def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig, *, mirror: bool = False,
+                   speed: float = 1.0) -> dict:
     from sim.session import simulate_session
 
-    motion = read_bvh(clip, fps=20)
+    motion = read_bvh(clip, fps=None if speed != 1.0 else 20)
+    if speed != 1.0:
+        motion = time_warp(motion, speed, fps=20)
+    if mirror:
+        motion = mirror_motion(motion)
     rng = np.random.default_rng(seed)
     session = simulate_session(
         motion, seed=seed, empty_frames=10, body=body,
-        sensor_height=float(rng.uniform(0.5, 1.8)), distance=float(rng.uniform(2.0, 5.0)),
+        sensor_height=float(rng.uniform(0.5, 2.5)), distance=float(rng.uniform(1.5, 6.0)),
         roll_deg=float(rng.normal(0.0, 2.0)), noise_std=float(rng.uniform(0.005, 0.025)),
         dropout=float(rng.uniform(0.0, 0.05)),
     )
@@ -178,7 +201,7 @@ def cmd_dataset(argv: list[str]) -> int:
     ap.add_argument("--unpack", type=Path, default=REPO / "data")
     ap.add_argument("--variations", type=int, default=1, help="simulated sessions per training clip")
     ap.add_argument("--max-clips", type=int, default=0, help="limit clips per split (0: all)")
-    ap.add_argument("--splits", default="train,val,test")
+    ap.add_argument("--splits", default="train,val", help="sides of the clip split to build (train, val, test)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--part", default="0/1", help="i/n: build only every n-th session from the i-th (parallel runs)")
     args = ap.parse_args(argv)
@@ -189,13 +212,16 @@ def cmd_dataset(argv: list[str]) -> int:
     clips = find_clips(args.motion, args.unpack)
     args.out.mkdir(parents=True, exist_ok=True)
     jobs = []
-    for split in args.splits.split(","):
-        chosen = clips[split][: args.max_clips] if args.max_clips else clips[split]
-        n_var = args.variations if split == "train" else 1
+    for side in args.splits.split(","):
+        if side not in SPLITS:
+            raise SystemExit(f"movin dataset: --splits takes train, val, test; got {side!r}")
+        chosen = clips[("clip", side)][: args.max_clips] if args.max_clips else clips[("clip", side)]
+        n_var = args.variations if side == "train" else 1
         for ci, clip in enumerate(chosen):
             for v in range(n_var):
-                jobs.append((split, clip, v, args.seed * 100003 + ci * 101 + v * 7 + SPLITS.index(split) * 1000003))
-    (args.out / "split.json").write_text(json.dumps({s: [c.name for c in clips[s]] for s in SPLITS}, indent=1))
+                jobs.append((side, clip, v, args.seed * 100003 + ci * 101 + v * 7 + SPLITS.index(side) * 1000003))
+    (args.out / "split.json").write_text(json.dumps({f"{s}/{side}": [c.name for c in v]
+                                                     for (s, side), v in clips.items()}, indent=1))
     done = 0
     jobs = jobs[part::n_parts]
     bar = tqdm(jobs, desc=f"dataset {part}/{n_parts}", unit="session")
@@ -204,10 +230,10 @@ def cmd_dataset(argv: list[str]) -> int:
         if path.exists():
             continue
         path.parent.mkdir(exist_ok=True)
-        # Training sees many bodies: every other clip's first session, and every later session, on a random one.
-        body = "random" if split == "train" and (v > 0 or hash_index(clip.name) % 2) else "original"
+        # Training sees many bodies, mirrored and time-warped motion (Variation); validation as captured.
+        var = Variation.draw(clip, v, np.random.default_rng(seed + 17)) if split == "train" else Variation()
         try:
-            seq = build_sequence(clip, seed, body, cfg)
+            seq = build_sequence(clip, seed, var.body, cfg, mirror=var.mirror, speed=var.speed)
         except Exception as exc:  # a clip that cannot be simulated is reported and skipped
             bar.write(f"skip {clip.name} v{v}: {type(exc).__name__}: {exc}")
             continue

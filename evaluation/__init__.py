@@ -1,0 +1,1 @@
+"""Evaluation, benchmarks and the dataset builder: commands that run the tracker over many frames."""
