@@ -34,15 +34,17 @@ from model.skeleton import Skeleton
 ASSETS = Path(__file__).parent / "assets"
 HIPS = "Hips"
 
-# Shape parameter ranges: (low, high) of BodyShape.random; all are unitless scale factors.
+# Shape parameter ranges: (low, high) of BodyShape.random; all are unitless scale factors. The
+# dataset's actors stand about 1.6 m (head joint 1.41 m): height 0.88-1.25 spans statures of about
+# 1.41-2.0 m; girth spans slim to heavy; the limb, torso and width factors change proportions.
 SHAPE_RANGES: dict[str, tuple[float, float]] = {
-    "height": (0.88, 1.12),          # every bone length and radius
-    "girth": (0.85, 1.30),           # radii of torso, neck and limbs (not feet: they stand on the floor)
-    "leg_length": (0.93, 1.07),      # thigh, shin and foot, on top of height
-    "arm_length": (0.93, 1.07),      # upper arm, forearm and hand
-    "torso_length": (0.93, 1.07),    # spine, chest, neck, head height
-    "shoulder_width": (0.90, 1.12),  # clavicles, chest width
-    "hip_width": (0.90, 1.15),       # hip joints, pelvis width
+    "height": (0.88, 1.25),          # every bone length and radius
+    "girth": (0.80, 1.45),           # radii of torso, neck and limbs (not feet: they stand on the floor)
+    "leg_length": (0.90, 1.10),      # thigh, shin and foot, on top of height
+    "arm_length": (0.90, 1.10),      # upper arm, forearm and hand
+    "torso_length": (0.90, 1.10),    # spine, chest, neck, head height
+    "shoulder_width": (0.88, 1.15),  # clavicles, chest width
+    "hip_width": (0.88, 1.20),       # hip joints, pelvis width
 }
 
 
