@@ -13,6 +13,13 @@ at a time:
         (release = 1: back on the prediction at once, as the paper's rule does; the default eases
         out over a few frames so the foot does not pop)
 
+Two gates keep the correction from hurting when the network's contact is wrong or its foot
+moves on purpose: a foot is locked only while its contact probability exceeds `confidence` (at
+least `threshold`), and the target never leaves the predicted foot by more than `max_correction`
+metres (a held target farther away is pulled onto that sphere, so the lock slides with the
+network's foot instead of fighting it). The IK therefore moves an ankle by at most
+`max_correction`.
+
 `blend` is the weight of the prediction: 0 pins the foot where it landed (no sliding at all, but a
 foot the network moves on purpose lags until it lifts), 1 is no correction. While held, the rule
 is an exponential smoother of the foot position with time constant about 1 / blend frames: on a
@@ -202,15 +209,22 @@ class FootContactIK:
     skeleton: gives the parents and the leg joints (`UpperLeg_L` ... `Foot_R`); the bone offsets
     come from each frame. blend: weight of the predicted foot while held (0..1). threshold: a
     contact probability above it means planted. release: fraction of the remaining gap closed
-    per frame once a foot lifts (1 = snap back at once).
+    per frame once a foot lifts (1 = snap back at once). confidence: the contact probability a
+    foot needs to be locked (at least threshold). max_correction: the furthest (metres) the
+    target may be from the predicted foot.
     """
 
     SIDES = ("L", "R")
 
-    def __init__(self, skeleton: Skeleton, *, blend: float = 0.1, threshold: float = 0.5, release: float = 0.5):
-        for name, v in (("blend", blend), ("threshold", threshold), ("release", release)):
+    def __init__(self, skeleton: Skeleton, *, blend: float = 0.1, threshold: float = 0.5, release: float = 0.5,
+                 confidence: float = 0.5, max_correction: float = 0.05):
+        for name, v in (("blend", blend), ("threshold", threshold), ("release", release), ("confidence", confidence)):
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"FootContactIK: {name} must be in [0, 1], got {v!r}")
+        if not (math.isfinite(max_correction) and max_correction > 0.0):
+            raise ValueError(f"FootContactIK: max_correction must be a positive number of metres, got {max_correction!r}")
+        self.confidence = max(float(confidence), float(threshold))
+        self.max_correction = float(max_correction)
         if release <= 0.0:
             raise ValueError("FootContactIK: release must be > 0 (0 would never let a lifted foot go)")
         self.skeleton = skeleton
@@ -238,16 +252,20 @@ class FootContactIK:
         out, active = [], []
         for i in range(2):
             pred = predicted_feet[i]
-            planted = bool(contacts[i] > self.threshold)
+            planted = bool(contacts[i] > self.confidence)
             prev = self._prev_foot[i]
             if planted and self._in_contact[i] and prev is not None:
-                out.append((1.0 - self.blend) * prev + self.blend * pred)
+                target = (1.0 - self.blend) * prev + self.blend * pred
+                d, n = _unit(target - pred)
+                if n > self.max_correction:  # bounded: the lock slides with the network's foot
+                    target = pred + d * self.max_correction
+                out.append(target)
                 active.append(True)
             elif planted:
                 out.append(pred.copy())  # onset: lock where the network put it
                 active.append(False)
             else:
-                gap = self._gap[i] * (1.0 - self.release)
+                gap = self._gap[i] * (1.0 - self.release)  # at most max_correction: it was a held gap
                 if np.linalg.norm(gap) < 1e-5:
                     gap = np.zeros(3)
                 out.append(pred + gap)
@@ -295,7 +313,7 @@ class FootContactIK:
                 foot_out = new_pos[leg.foot]
             self._gap[i] = foot_out - predicted[i]
             self._prev_foot[i] = foot_out.copy()
-            self._in_contact[i] = bool(contacts[i] > self.threshold)
+            self._in_contact[i] = bool(contacts[i] > self.confidence)
         return dataclasses.replace(frame, rotations=new_rot, positions=new_pos)
 
     def _leg_fk(self, root: np.ndarray, offsets: np.ndarray, rotations: np.ndarray) -> tuple[dict, dict]:

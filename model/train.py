@@ -50,6 +50,8 @@ class TrainConfig:
     cond_yaw_deg: float = 20.0
     cond_flip: float = 0.05
     threads: int = 2
+    device: str = "cpu"  # cpu, cuda, cuda:N, or auto (cuda when there is one)
+    bf16: bool = False  # bf16 autocast for the networks (AMX on this CPU; tensor cores on a GPU); FK and losses in fp32
     seed: int = 0
     log_every: int = 25
     ckpt_every: int = 200
@@ -159,14 +161,35 @@ class Batcher:
         }
 
 
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"train: --device={name} but torch sees no CUDA device (torch {torch.__version__})")
+    if device.type not in ("cpu", "cuda"):
+        raise SystemExit(f"train: --device must be cpu, cuda, cuda:N or auto, got {name!r}")
+    return device
+
+
 class Trainer:
-    def __init__(self, model: MovinCVAE, norm: Normaliser, tcfg: TrainConfig):
+    def __init__(self, model: MovinCVAE, norm: Normaliser, tcfg: TrainConfig, device: torch.device | None = None):
         self.model, self.norm, self.tcfg = model, norm, tcfg
-        self.gm, self.gs = torch.tensor(norm.g_mean), torch.tensor(norm.g_std)
-        self.xm, self.xs = torch.tensor(norm.x_mean), torch.tensor(norm.x_std)
+        self.device = device or torch.device("cpu")
+        as_t = lambda a: torch.tensor(a, dtype=torch.float32, device=self.device)
+        self.gm, self.gs = as_t(norm.g_mean), as_t(norm.g_std)
+        self.xm, self.xs = as_t(norm.x_mean), as_t(norm.x_std)
         sk = bandai_skeleton()
         self.parents = sk.parents.tolist()
-        self.local_index = torch.as_tensor(LOCAL_INDEX)
+        self.local_index = torch.as_tensor(LOCAL_INDEX, device=self.device)
+
+    def autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.tcfg.bf16)
+
+    def to_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if self.device.type == "cpu":
+            return batch
+        return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
     def perturb_heading(self, g_prev_n: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         """Normalised g (B, G) with the pelvis rotation of some rows turned about +y (`cond_noise`)."""
@@ -176,7 +199,8 @@ class Trainer:
             return g_prev_n
         yaw = np.radians(rng.normal(0.0, tc.cond_yaw_deg, B)) + np.pi * (rng.random(B) < tc.cond_flip)
         yaw = np.where(rng.random(B) < tc.cond_noise, yaw, 0.0)
-        c, s = torch.as_tensor(np.cos(yaw), dtype=torch.float32), torch.as_tensor(np.sin(yaw), dtype=torch.float32)
+        c = torch.as_tensor(np.cos(yaw), dtype=torch.float32, device=self.device)
+        s = torch.as_tensor(np.sin(yaw), dtype=torch.float32, device=self.device)
         raw = g_prev_n * self.gs + self.gm
         d6 = raw[:, 3:9].reshape(B, 2, 3)  # the rotation's first two columns, each turned by R_y
         x, y, z = d6[..., 0], d6[..., 1], d6[..., 2]
@@ -188,8 +212,8 @@ class Trainer:
         """Character positions (B, 20, 3) from predicted local rotations and true bone offsets."""
         B = x_hat_raw.shape[0]
         J = len(self.parents)
-        mats = torch.eye(3).repeat(B, J, 1, 1)
-        mats[:, self.local_index] = matrix_from_sixd(x_hat_raw[..., 3:9])
+        mats = torch.eye(3, device=x_hat_raw.device).repeat(B, J, 1, 1)
+        mats[:, self.local_index] = matrix_from_sixd(x_hat_raw[..., 3:9].float())
         trans = bone.clone()
         trans[:, :2] = 0.0  # joint_Root and pelvis at the origin, pelvis unrotated: the character frame
         pos, _ = forward_kinematics(self.parents, trans, mats)
@@ -199,38 +223,43 @@ class Trainer:
         self, batch: dict, p_own: float, rng: np.random.Generator, noise: bool = True
     ) -> tuple[torch.Tensor, dict]:
         m = self.model
+        batch = self.to_device(batch)
         B, T = batch["g"].shape[:2]
-        feats = m.frame_encoder(batch["points"], batch["c1"], batch["g1"], batch["c2"], batch["g2"])  # (U, P)
+        with self.autocast():
+            feats = m.frame_encoder(batch["points"], batch["c1"], batch["g1"], batch["c2"], batch["g2"])  # (U, P)
         present = batch["present"]
         g_n = (batch["g"] - self.gm) / self.gs  # (B, T, G)
         x_n = (batch["x"] - self.xm) / self.xs  # (B, T, J, X)
         g_prev = (batch["g_prev"] - self.gm) / self.gs
         x_prev = (batch["x_prev"] - self.xm) / self.xs
-        cold = torch.as_tensor(rng.random(B) < self.tcfg.cold_start)[:, None]
+        cold = torch.as_tensor(rng.random(B) < self.tcfg.cold_start, device=self.device)[:, None]
         g_prev = torch.where(cold, torch.zeros_like(g_prev), g_prev)
         x_prev = torch.where(cold[..., None], torch.zeros_like(x_prev), x_prev)
-        total = torch.zeros(())
-        logs = {"local": 0.0, "global": 0.0, "fk": 0.0, "kl": 0.0}
+        total = torch.zeros((), device=self.device)
+        parts = torch.zeros(4, device=self.device)  # local, global, fk, kl summed over the rollout
         for k in range(T):
             idx = batch["inverse"][:, k]  # (B, H)
-            f_p = m.embed_points(feats[idx], batch["offsets_c"][:, k], present[idx])
+            with self.autocast():
+                f_p = m.embed_points(feats[idx], batch["offsets_c"][:, k], present[idx])
             g_cond = g_prev
             if noise and self.tcfg.cond_noise > 0:
                 g_cond = self.perturb_heading(g_prev, rng)
                 if k == 0:  # a cold start stays the plain mean pose
                     g_cond = torch.where(cold, g_prev, g_cond)
-            x_hat, g_hat, mu, logvar = m(f_p, x_prev, g_cond, x_n[:, k], g_n[:, k])
+            with self.autocast():
+                x_hat, g_hat, mu, logvar = m(f_p, x_prev, g_cond, x_n[:, k], g_n[:, k])
+            x_hat, g_hat, mu, logvar = x_hat.float(), g_hat.float(), mu.float(), logvar.float()  # losses in fp32
             l_local = (x_hat - x_n[:, k]).abs().mean()
             l_global = (g_hat - g_n[:, k]).abs().mean()
             x_raw = x_hat * self.xs + self.xm
             l_fk = (self.fk_positions(x_raw, batch["bone"]) - batch["x"][:, k, :, :3]).abs().mean()
             l_kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).mean()
             total = total + l_local + l_global + self.tcfg.w_fk * l_fk + self.tcfg.w_kl * l_kl
-            for name, v in zip(logs, (l_local, l_global, l_fk, l_kl)):
-                logs[name] += float(v.detach()) / T
-            own = torch.as_tensor(rng.random(B) < p_own)[:, None]
+            parts = parts + torch.stack([l_local, l_global, l_fk, l_kl]).detach()
+            own = torch.as_tensor(rng.random(B) < p_own, device=self.device)[:, None]
             g_prev = torch.where(own, g_hat.detach(), g_n[:, k])
             x_prev = torch.where(own[..., None], x_hat.detach(), x_n[:, k])
+        logs = dict(zip(("local", "global", "fk", "kl"), (parts / T).tolist(), strict=True))  # one device sync
         return total / T, logs
 
 
@@ -241,7 +270,7 @@ def save_checkpoint(path: Path, model: MovinCVAE, norm: Normaliser, extra: dict)
         {
             "format": "movin-checkpoint/1",
             "config": model.cfg.to_dict(),
-            "state_dict": model.state_dict(),
+            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
             "normaliser": norm.state(),
             "local_joints": list(LOCAL_JOINTS),
             **extra,
@@ -281,6 +310,7 @@ def plot_curves(history: list[dict], path: Path) -> None:
 
 def train(tcfg: TrainConfig) -> Path:
     torch.set_num_threads(tcfg.threads)
+    device = resolve_device(tcfg.device)
     torch.manual_seed(tcfg.seed)
     rng = np.random.default_rng(tcfg.seed)
     out = Path(tcfg.out)
@@ -296,7 +326,7 @@ def train(tcfg: TrainConfig) -> Path:
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     start, history, norm, wall0 = 0, [], None, 0.0
     if ckpt_path.exists():  # resume
-        ck = torch.load(ckpt_path, weights_only=False)
+        ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         model.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["optimizer"])
         start, history, wall0 = ck["step"], ck.get("history", []), ck.get("wall_seconds", 0.0)
@@ -304,7 +334,12 @@ def train(tcfg: TrainConfig) -> Path:
         print(f"train: resumed from {ckpt_path} at step {start}")
     if norm is None:
         norm = normaliser_from(cache)
-    trainer = Trainer(model, norm, tcfg)
+    model.to(device)
+    for state in opt.state.values():  # a resumed optimizer's moments go where the weights are
+        for k, v in state.items():
+            if torch.is_tensor(v) and k != "step":
+                state[k] = v.to(device)
+    trainer = Trainer(model, norm, tcfg, device)
     batcher = Batcher(cache, cfg, tcfg, rng)
     val_batches = None
     if val is not None:
@@ -318,13 +353,14 @@ def train(tcfg: TrainConfig) -> Path:
         sched.step()
     print(
         f"train: {cache.n_sequences} sequences, {cache.n_frames} frames; "
-        f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {tcfg.steps} steps"
+        f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {tcfg.steps} steps; "
+        f"batch {tcfg.batch} on {device}{' (bf16 autocast)' if tcfg.bf16 else ''}"
     )
     t_start = time.time()
     running: dict[str, float] = {}
     step = start
 
-    def checkpoint(final: bool = False) -> None:
+    def checkpoint() -> None:
         extra = {
             "step": step, "optimizer": opt.state_dict(), "history": history,
             "wall_seconds": wall0 + time.time() - t_start, "train_config": dataclasses.asdict(tcfg),
@@ -351,6 +387,7 @@ def train(tcfg: TrainConfig) -> Path:
             running = {}
             elapsed = time.time() - t_start
             rate = (step - start) / max(elapsed, 1e-9)
+            entry["samples_per_s"] = rate * tcfg.batch * tcfg.rollout
             if val_batches is not None and (step % tcfg.ckpt_every == 0 or step == tcfg.steps):
                 model.eval()
                 with torch.no_grad():
@@ -368,7 +405,8 @@ def train(tcfg: TrainConfig) -> Path:
             print(
                 f"step {step}/{tcfg.steps} loss {entry['loss']:.4f} local {entry['local']:.3f} "
                 f"global {entry['global']:.3f} fk {entry['fk'] * 100:.2f}cm kl {entry['kl']:.3f} "
-                f"p_own {p_own:.2f}{val_txt} | {rate:.2f} step/s, eta {eta / 60:.1f} min",
+                f"p_own {p_own:.2f}{val_txt} | {rate:.2f} step/s ({entry['samples_per_s']:.0f} frames/s), "
+                f"eta {eta / 60:.1f} min",
                 flush=True,
             )
         if step % tcfg.ckpt_every == 0:
@@ -376,7 +414,7 @@ def train(tcfg: TrainConfig) -> Path:
         if tcfg.max_minutes and (time.time() - t_start) / 60 >= tcfg.max_minutes:
             print(f"train: stopping at step {step}: reached max_minutes={tcfg.max_minutes}")
             break
-    checkpoint(final=True)
+    checkpoint()
     print(f"train: wrote {ckpt_path} after {(wall0 + time.time() - t_start) / 60:.1f} min")
     return ckpt_path
 

@@ -13,6 +13,7 @@ from model.skeleton import bandai_skeleton, bandai_tpose_rotations
 
 SK = bandai_skeleton()
 LEG_L = LegChain.from_skeleton(SK, "L")
+LEG_R = LegChain.from_skeleton(SK, "R")
 
 
 def _fk(root, rotations, offsets=SK.offsets):
@@ -205,10 +206,26 @@ def test_ik_reduces_foot_sliding_on_a_jittery_sequence():
 def test_ik_reduces_a_steady_drift_over_a_step():
     rot = _standing(0.35)
     roots = np.array([[0.01 * t, 0.87, 0.004 * t] for t in range(12)])
-    raw, fixed = _run(FootContactIK(SK), roots, [[1.0, 1.0]] * 12, rot)
+    raw, fixed = _run(FootContactIK(SK, max_correction=0.2), roots, [[1.0, 1.0]] * 12, rot)
     j = LEG_L.foot
     before, after = _horizontal_slide(raw, j), _horizontal_slide(fixed, j)
     assert after < 0.5 * before, (before, after)
+
+
+def test_ik_correction_is_bounded_and_gated_by_confidence():
+    """The ankle never leaves the network's prediction by more than max_correction, and a
+    contact below `confidence` is not locked at all."""
+    rot = _standing(0.35)
+    roots = np.array([[0.02 * t, 0.87, 0.0] for t in range(20)])  # 40 cm of drift while "planted"
+    raw, fixed = _run(FootContactIK(SK, max_correction=0.03), roots, [[1.0, 1.0]] * 20, rot)
+    for leg in (LEG_L, LEG_R):
+        gap = np.linalg.norm(fixed[:, leg.foot] - raw[:, leg.foot], axis=-1)
+        assert gap.max() <= 0.03 + 1e-6 and gap.max() > 0.02, gap.max()
+    raw, fixed = _run(FootContactIK(SK, confidence=0.8), roots, [[0.7, 0.9]] * 20, rot)
+    np.testing.assert_allclose(fixed[:, LEG_L.foot], raw[:, LEG_L.foot], atol=1e-9)  # 0.7 < 0.8: free
+    assert np.linalg.norm(fixed[:, LEG_R.foot] - raw[:, LEG_R.foot], axis=-1).max() > 0.01  # locked
+    with pytest.raises(ValueError, match="max_correction"):
+        FootContactIK(SK, max_correction=float("nan"))
 
 
 def test_reset_forgets_the_lock():

@@ -196,3 +196,47 @@ def test_train_config_rejects_unknown_keys():
         resolve_config(["--stepz=5"])
     with pytest.raises(SystemExit, match="unknown model key"):
         resolve_config(["--model.nope=1"])
+
+
+def test_bf16_step_loss_is_within_tolerance_of_fp32(tiny_run):
+    """The same batch, weights and random draws: the bf16-autocast rollout loss stays within 2 %
+    of the fp32 one, and its gradients point the same way."""
+    from model.config import MovinConfig
+    from model.cvae import MovinCVAE
+    from model.features import Normaliser
+    from model.runtime import load_checkpoint
+    from model.train import Batcher, Cache, TrainConfig, Trainer
+
+    path, root = tiny_run
+    ck = load_checkpoint(path)
+    model = MovinCVAE(MovinConfig.from_dict(ck["config"]))
+    model.load_state_dict(ck["state_dict"])
+    norm = Normaliser.from_state(ck["normaliser"])
+    model.train()
+    cache = Cache(root / "cache" / "train")
+    grads, losses = [], []
+    for bf16 in (False, True):
+        tcfg = TrainConfig(batch=8, rollout=4, bf16=bf16, cond_noise=0.5)
+        batch = Batcher(cache, model.cfg, tcfg, np.random.default_rng(5)).sample()
+        torch.manual_seed(0)
+        loss, logs = Trainer(model, norm, tcfg).rollout_loss(batch, 0.5, np.random.default_rng(7))
+        model.zero_grad()
+        loss.backward()
+        grads.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
+        losses.append(float(loss.detach()))
+        assert loss.dtype == torch.float32 and set(logs) == {"local", "global", "fk", "kl"}
+    assert losses[1] == pytest.approx(losses[0], rel=0.02)
+    cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
+    assert cos > 0.95
+
+
+def test_train_device_is_checked():
+    from model.train import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type in ("cpu", "cuda")
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="no CUDA device"):
+            resolve_device("cuda")
+    with pytest.raises((SystemExit, RuntimeError), match="device"):
+        resolve_device("tpu")
