@@ -222,7 +222,7 @@ class FootContactIK:
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"FootContactIK: {name} must be in [0, 1], got {v!r}")
         if not (math.isfinite(max_correction) and max_correction > 0.0):
-            raise ValueError(f"FootContactIK: max_correction must be a positive number of metres, got {max_correction!r}")
+            raise ValueError(f"FootContactIK: max_correction must be a positive distance (m), got {max_correction!r}")
         self.confidence = max(float(confidence), float(threshold))
         self.max_correction = float(max_correction)
         if release <= 0.0:
