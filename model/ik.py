@@ -216,8 +216,8 @@ class FootContactIK:
 
     SIDES = ("L", "R")
 
-    def __init__(self, skeleton: Skeleton, *, blend: float = 0.1, threshold: float = 0.5, release: float = 0.5,
-                 confidence: float = 0.5, max_correction: float = 0.05):
+    def __init__(self, skeleton: Skeleton, *, blend: float = 0.5, threshold: float = 0.5, release: float = 0.5,
+                 confidence: float = 0.5, max_correction: float = 0.03):
         for name, v in (("blend", blend), ("threshold", threshold), ("release", release), ("confidence", confidence)):
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"FootContactIK: {name} must be in [0, 1], got {v!r}")

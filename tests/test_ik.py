@@ -140,7 +140,7 @@ def test_no_change_without_contact():
 
 
 def test_onset_keeps_prediction_then_locks():
-    ik = FootContactIK(SK, blend=0.0)
+    ik = FootContactIK(SK, blend=0.0, max_correction=0.1)
     rot = _standing(0.3)
     f0 = _frame(np.array([0.0, 0.88, 0.0]), rot, [1.0, 0.0])
     out0 = ik.apply(f0)
@@ -193,7 +193,7 @@ def test_ik_reduces_foot_sliding_on_a_jittery_sequence():
     rot = _standing(0.35)
     roots = np.array([0.0, 0.87, 0.0]) + rng.normal(scale=[0.01, 0.002, 0.01], size=(30, 3))
     contacts = [[1.0, 1.0]] * 20 + [[0.0, 1.0]] * 10
-    raw, fixed = _run(FootContactIK(SK), roots, contacts, rot)
+    raw, fixed = _run(FootContactIK(SK, blend=0.1, max_correction=0.05), roots, contacts, rot)
     for side in ("L", "R"):
         j = SK.index(f"Foot_{side}")
         before, after = _horizontal_slide(raw[:20], j), _horizontal_slide(fixed[:20], j)
@@ -206,7 +206,7 @@ def test_ik_reduces_foot_sliding_on_a_jittery_sequence():
 def test_ik_reduces_a_steady_drift_over_a_step():
     rot = _standing(0.35)
     roots = np.array([[0.01 * t, 0.87, 0.004 * t] for t in range(12)])
-    raw, fixed = _run(FootContactIK(SK, max_correction=0.2), roots, [[1.0, 1.0]] * 12, rot)
+    raw, fixed = _run(FootContactIK(SK, blend=0.1, max_correction=0.2), roots, [[1.0, 1.0]] * 12, rot)
     j = LEG_L.foot
     before, after = _horizontal_slide(raw, j), _horizontal_slide(fixed, j)
     assert after < 0.5 * before, (before, after)
@@ -217,7 +217,7 @@ def test_ik_correction_is_bounded_and_gated_by_confidence():
     contact below `confidence` is not locked at all."""
     rot = _standing(0.35)
     roots = np.array([[0.02 * t, 0.87, 0.0] for t in range(20)])  # 40 cm of drift while "planted"
-    raw, fixed = _run(FootContactIK(SK, max_correction=0.03), roots, [[1.0, 1.0]] * 20, rot)
+    raw, fixed = _run(FootContactIK(SK, blend=0.1, max_correction=0.03), roots, [[1.0, 1.0]] * 20, rot)
     for leg in (LEG_L, LEG_R):
         gap = np.linalg.norm(fixed[:, leg.foot] - raw[:, leg.foot], axis=-1)
         assert gap.max() <= 0.03 + 1e-6 and gap.max() > 0.02, gap.max()
