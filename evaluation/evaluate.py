@@ -19,13 +19,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _test_clips(motion_dir: Path) -> list[Path]:
-    from model.dataset import find_clips
+def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> list[Path]:
+    from evaluation.dataset import find_clips
+    from model.splits import evaluation_clips
 
-    return find_clips(motion_dir, REPO / "data")["test"]
+    return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
 
 
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0) -> dict:
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original") -> dict:
     """Simulate one clip, run every estimator through the live tracker -> {"pred": {row: arrays}, "gt": arrays}.
 
     ``estimators``: {row: (estimator, use_ik, smoothing config or None)}.
@@ -44,7 +45,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     motion = read_bvh(clip, fps=20)
     if max_frames:
         motion = motion.slice(0, max_frames)
-    session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body="original"))
+    session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body=body))
     frames = session.frames()
     n_empty = session.empty_frames
     calibration = calibrate_empty_room(frames[:n_empty])
@@ -89,7 +90,13 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
 
 def cmd_evaluate(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
-    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: the test split of the shared data)")
+    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: --split's side of the shared data)")
+    ap.add_argument("--split", choices=("clip", "style", "content"), default="clip",
+                    help="held-out clips, whole held-out styles, or whole held-out kinds of motion (model.splits)")
+    ap.add_argument("--side", choices=("val", "test"), default="test",
+                    help="choose checkpoints and settings on val; report test once")
+    ap.add_argument("--body", choices=("auto", "original", "random"), default="auto",
+                    help="performer's body: auto is the clip's own for --split clip, random bodies otherwise")
     ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
     ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
     ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
@@ -105,7 +112,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
     from model.runtime import PoseEstimator
 
-    clips = [Path(p) for p in args.bvh] if args.bvh else _test_clips(args.motion)
+    clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
+    body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
     if args.max_clips:
         clips = clips[: args.max_clips]
     if not clips:
@@ -131,7 +139,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     missing = dict.fromkeys(estimators, 0)
     total = 0
     for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames)
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body)
         total += len(res["gt"]["root"])
         for row, pred in res["pred"].items():
             # Frames before the first detection have no pose: they are counted, not scored.
@@ -144,7 +152,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     for row in rows:
         print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
     if args.json:
-        doc = {"clips": [c.name for c in clips], "rows": rows}
+        doc = {"split": None if args.bvh else args.split, "side": None if args.bvh else args.side, "body": body,
+               "clips": [c.name for c in clips], "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
     if args.plot:
         plot_per_joint(rows, args.plot)

@@ -35,10 +35,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from calibration.errors import CalibrationError
-from server import ingest, stream
+from server import ingest, stream, validation
 from server.auth import authorize_websocket, require_token
 from server.errors import Conflict, Failed, NotFound
 from server.hub import Hub
+from server.limits import RequestGuard, body_limits
 from server.metrics import Metrics, labels
 from server.protocol import PROTOCOL_VERSION, skeleton_message
 from server.recorder import RecordingError
@@ -214,10 +215,11 @@ class SensorInfo(BaseModel):
     sensor: str
     state: str
     calibrated: bool
+    stale: bool = Field(False, description="The sensor sent frames, then none for more than 2 s.")
 
 
 class GroundRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     frames: int = Field(10, ge=1, le=200, description="How many of the most recent frames to use.")
     distance_threshold: float = Field(0.03, gt=0.0, le=0.5, description="RANSAC inlier distance, metres.")
     ransac_n: int = Field(3, ge=3, le=10)
@@ -225,7 +227,7 @@ class GroundRequest(BaseModel):
 
 
 class BackgroundRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     frames: int = Field(20, ge=1, le=400, description="How many of the next frames to capture.")
     kind: Literal["beam", "voxel"] = "beam"
     ground: bool = Field(False, description="Also estimate the ground from the same frames.")
@@ -309,6 +311,10 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
     app.state.settings = settings
     app.state.movin = server
     app.state.hub = server.hub
+    # The token and the body size are checked before a route reads the body (server.limits).
+    app.add_middleware(RequestGuard, token=settings.token, max_body_bytes=settings.max_body_bytes,
+                       limits=body_limits(settings))
+    validation.install(app)
     for error, status in HTTP_STATUS.items():
         app.add_exception_handler(error, _status_handler(status))
     app.include_router(_api(server))

@@ -17,9 +17,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("sim.cli", "Simulate a LiDAR session from a BVH clip."),
     "calibrate": ("calibration.cli", "Calibrate ground plane and background from a session."),
     "segment": ("calibration.cli", "Segment the person in every frame of a session."),
-    "dataset": ("model.cli", "Build the training cache from BVH clips."),
+    "dataset": ("evaluation.dataset", "Build the training cache from BVH clips."),
     "train": ("model.cli", "Train the MOVIN model."),
-    "infer": ("server.offline", "Run the live tracker offline on a session or recording, write BVH."),
+    "send": ("sensors.send", "Stream a sensor or a recording to a server's ingest (docs/sensors.md)."),
+    "infer": ("server.offline", "Run the live tracker offline on a session, recording or source, write BVH."),
     "evaluate": ("evaluation.evaluate", "Evaluate on the test split; tables like the paper's."),
     "bench": ("evaluation.bench", "Per-stage latency percentiles of the live tracker."),
 }

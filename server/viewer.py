@@ -28,7 +28,8 @@ runs no kinematics of its own, docs/viewer.md). Query parameters: ``max_points``
 the background is thinned evenly, person points are always kept) and ``every`` (send every k-th
 frame, default 1). Text messages on the same socket are JSON: ``{"type": "hello", ...}`` first,
 ``{"type": "error", "message": ...}`` on a bad request. A slow page drops frames (two queued at
-most); the pipeline never waits for it.
+most); the pipeline never waits for it, and a page that does not read is closed like every stream
+client (``server.limits.send_within``).
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from server.hub import AsyncQueueSubscriber, FrameResult
-from server.settings import SENSOR_NAME, valid_sensor_name
+from server.limits import ClientStalled, close_stalled, send_within
+from server.settings import SENSOR_NAME, Settings, valid_sensor_name
 
 log = logging.getLogger(__name__)
 
@@ -161,26 +163,21 @@ def _int_param(websocket: WebSocket, name: str, default: int, lo: int, hi: int) 
 
 
 class _SensorPose:
-    """T_world_sensor of a sensor, read from its session's calibration (cheap: a dict lookup)."""
+    """T_world_sensor of each frame: that of the calibration the frame was processed with
+    (``FrameResult.calibration``, set by the tracker), converted once per calibration."""
 
-    def __init__(self, server: Any, sensor: str) -> None:
-        self.server, self.sensor = server, sensor
+    def __init__(self) -> None:
         self._calibration: Any = None
         self._T: np.ndarray | None = None
 
     def get(self, result: FrameResult) -> np.ndarray | None:
-        if result.w_points is None:
+        calibration = result.calibration
+        if result.w_points is None or calibration is None:
             return None
-        session = None if self.server is None else self.server.session(self.sensor)
-        calibration = None if session is None else session.calibration
-        if calibration is not None:
-            if calibration is not self._calibration:
-                self._calibration = calibration
-                self._T = np.asarray(calibration.T_world_sensor, dtype=np.float64)
-            return self._T
-        from server.recorder import sensor_transform  # no session object (tests): from the points
-
-        return sensor_transform(result.s_points, result.w_points)
+        if calibration is not self._calibration:
+            self._calibration = calibration
+            self._T = np.asarray(calibration.T_world_sensor, dtype=np.float64)
+        return self._T
 
 
 async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) -> None:
@@ -202,7 +199,8 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
     handle = hub.subscribe(sensor, queue)
     if server is not None:
         server.client_opened(sensor, "points")
-    pose = _SensorPose(server, sensor)
+    pose = _SensorPose()
+    timeout = (server.settings if server is not None else Settings).client_timeout_s
     await websocket.send_text(json.dumps({"type": "hello", "sensor": sensor, "format": "MOVC", "version": 1,
                                           "max_points": max_points, "every": every}))
     closed = asyncio.Event()
@@ -228,9 +226,11 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
                 break
             waiter.cancel()
             result = getter.result()
-            await websocket.send_bytes(encode_points(result, pose.get(result), max_points=max_points))
+            await send_within(websocket, encode_points(result, pose.get(result), max_points=max_points), timeout)
     except (WebSocketDisconnect, RuntimeError, ConnectionError):
         pass
+    except ClientStalled:  # the one slow-client rule of every stream (server.limits)
+        await close_stalled(websocket, None if server is None else server.metrics, sensor, "points")
     finally:
         queue.close()
         hub.unsubscribe(handle)

@@ -2,12 +2,14 @@
 
     core (model's numpy kinematics: skeleton, rotations, kinematics, bvh, pose, sensor)
       -> sim -> calibration          model (the network, runtime, smoothing, IK, metrics)
+         sim -> sensors (device and file drivers)
            -> tracker (LiveTracker: calibration + model)
                 -> evaluation (evaluate, bench, the dataset builder)    server (app, sessions, outputs)
 
 Every ``import`` counts, the lazy ones inside functions and those under ``TYPE_CHECKING`` too
-(read with ``ast``, nothing is imported). ``server.cli`` names the evaluation commands' modules as
-strings for ``importlib``: the command table, not an import.
+(read with ``ast``, nothing is imported). ``server.cli`` names the commands' modules as strings for
+``importlib``: the command table, not an import. ``sensors.send`` is the ``movin send`` command, a
+client of the server's wire protocol: it sits in the command layer with the server.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("model", "sim", "calibration", "tracker", "evaluation", "server")
+PACKAGES = ("model", "sim", "calibration", "sensors", "tracker", "evaluation", "server")
 CORE = {"model.skeleton", "model.rotations", "model.kinematics", "model.bvh", "model.pose", "model.sensor"}
 
 # unit -> the units it may import (itself included)
@@ -27,18 +29,22 @@ ALLOWED: dict[str, set[str]] = {
     "sim": {"core", "sim"},
     "calibration": {"core", "sim", "calibration"},  # calibration's own evaluation simulates scenes
     "model": {"core", "model"},
+    "sensors": {"core", "sim", "sensors"},  # the virtual sensor plays the simulator
     "tracker": {"core", "calibration", "model", "tracker"},
     "evaluation": {"core", "sim", "calibration", "model", "tracker", "evaluation"},
-    "server": {"core", "sim", "calibration", "model", "tracker", "server"},
+    "server": {"core", "sim", "calibration", "model", "sensors", "tracker", "server"},
 }
+COMMAND_MODULES = {"sensors.send": "server"}  # modules that belong to the command layer, wherever they sit
 
-# Known violations, (module, unit it imports): the lead removes these when the dataset builder moves
-# to evaluation/dataset.py (issue 13). An entry that no longer happens fails the test: delete it.
-KNOWN_VIOLATIONS = {("model.dataset", "sim"), ("model.dataset", "calibration")}
+# Known violations, (module, unit it imports). An entry that no longer happens fails the test: delete it.
+KNOWN_VIOLATIONS: set[tuple[str, str]] = set()
 
 
 def unit(module: str) -> str | None:
     """The layer a dotted module name belongs to, or None for third-party ones."""
+    for name, layer in COMMAND_MODULES.items():
+        if module == name or module.startswith(name + "."):
+            return layer
     top = module.split(".")[0]
     if top not in PACKAGES:
         return None
