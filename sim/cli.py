@@ -16,9 +16,15 @@ import numpy as np
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="movin simulate",
-        description="Simulate a LiDAR session (a 56x192 solid-state sensor at 20 Hz) from a BVH clip.",
+        description="Simulate a LiDAR session from a BVH clip (default: the paper's 56x192 solid-state "
+                    "sensor at 20 Hz; --sensor for another scan pattern).",
     )
-    ap.add_argument("clip", help="a BVH clip with the Bandai Namco skeleton (any frame rate; resampled to 20 Hz)")
+    from sim.profiles import PROFILES
+
+    ap.add_argument("--sensor", default="mlx", choices=tuple(PROFILES), metavar="PROFILE",
+                    help=f"sensor profile: {', '.join(PROFILES)} (default mlx; docs/simulator.md)")
+    ap.add_argument("clip", help="a BVH clip with the Bandai Namco skeleton (any frame rate; resampled to the "
+                                 "sensor's)")
     ap.add_argument("-o", "--output", help="session file to write (.npz)")
     ap.add_argument("--seed", type=int, default=0, help="everything random comes from it (default 0)")
     ap.add_argument("--empty-frames", type=int, default=0, metavar="N",
@@ -34,15 +40,16 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--pitch", type=float, default=None, metavar="DEG",
                     help="sensor pitch, degrees up; default: centre the performer vertically")
     ap.add_argument("--roll", type=float, default=0.0, metavar="DEG", help="sensor roll, degrees (default 0)")
-    ap.add_argument("--noise", type=float, default=0.015, metavar="M", help="range noise std, metres (default 0.015)")
-    ap.add_argument("--dropout", type=float, default=0.01, metavar="P",
-                    help="probability that a return is lost (default 0.01)")
+    ap.add_argument("--noise", type=float, default=None, metavar="M",
+                    help="range noise std, metres (default: the profile's, 0.015 for mlx)")
+    ap.add_argument("--dropout", type=float, default=None, metavar="P",
+                    help="probability that a return is lost (default: the profile's, 0.01 for mlx)")
     ap.add_argument("--body-dropout", type=float, default=0.0, metavar="P",
                     help="further probability that a return from the performer is lost (default 0)")
     ap.add_argument("--room", default="random", choices=("random", "floor", "none"),
                     help="random: walls, ceiling and props from the seed; floor: a floor only")
     ap.add_argument("--gt-bvh", metavar="GT.bvh",
-                    help="write the ground-truth motion (20 Hz, on the body simulated) as BVH")
+                    help="write the ground-truth motion (sensor rate, on the body simulated) as BVH")
     ap.add_argument("--preview", metavar="PNG", help="draw one frame to a PNG")
     ap.add_argument("--preview-frame", type=int, default=None, metavar="K",
                     help="session frame to draw (counting empty frames); default: the clip's middle frame")
@@ -78,7 +85,7 @@ def cmd_simulate(argv: list[str]) -> int:
             args.clip, seed=args.seed, empty_frames=args.empty_frames, body=args.body,
             sensor_height=args.sensor_height, distance=args.distance, heading_deg=args.heading,
             pitch_deg=args.pitch, roll_deg=args.roll, noise_std=args.noise, dropout=args.dropout,
-            body_dropout=args.body_dropout, room=args.room,
+            body_dropout=args.body_dropout, room=args.room, profile=args.sensor,
         )
         frame = args.preview_frame
         if frame is None:
@@ -97,7 +104,7 @@ def cmd_simulate(argv: list[str]) -> int:
     clip = slice(rig.empty_frames, None)
     m = rig.placement.mount
     print(f"simulated {rig.n_frames} frames ({rig.empty_frames} empty + {rig.n_clip_frames} of the clip, "
-          f"{rig.spec.rate_hz:g} Hz): {counts.mean():.0f} returns a frame, "
+          f"{rig.spec.rate_hz:g} Hz) of {rig.profile.name}: {counts.mean():.0f} returns a frame, "
           f"{np.median(fg[clip]) if rig.n_clip_frames else 0:.0f} on the performer (median); sensor "
           f"{rig.placement.distance:.2f} m away, {rig.placement.sensor_height:.2f} m high, heading "
           f"{m.yaw_deg:.1f}°, pitch {m.pitch_deg:.1f}°")

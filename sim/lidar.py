@@ -92,6 +92,7 @@ class LidarNoise:
     range_std: float = 0.015
     dropout: float = 0.01
     body_dropout: float = 0.0
+    range_std_quadratic: float = 0.0  # m per m^2: depth cameras' error grows as range^2
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.range_std) and 0 <= self.range_std <= 0.5):
@@ -100,6 +101,8 @@ class LidarNoise:
             raise ValueError(f"dropout must be a probability in [0, 1), got {self.dropout!r}")
         if not (np.isfinite(self.body_dropout) and 0 <= self.body_dropout < 1):
             raise ValueError(f"body_dropout must be a probability in [0, 1), got {self.body_dropout!r}")
+        if not (np.isfinite(self.range_std_quadratic) and 0 <= self.range_std_quadratic <= 0.1):
+            raise ValueError(f"range_std_quadratic must be in [0, 0.1] m/m^2, got {self.range_std_quadratic!r}")
 
 
 def _scene(vertices: np.ndarray, triangles: np.ndarray, nthreads: int = 1):
@@ -118,6 +121,24 @@ def _t_hit(scene, rays: np.ndarray, nthreads: int) -> np.ndarray:
     """
     hits = scene.cast_rays(o3c.Tensor(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=nthreads)
     return hits["t_hit"].numpy().copy()
+
+
+def _instanced_scene(body: BodyMesh, far: float, nthreads: int):
+    """(part shifts (P, 3), scene) of the body's parts laid out once, each rigid in its bone's frame.
+
+    Part p's local mesh is shifted to its own cell of a 3D grid around the origin (small
+    coordinates keep float32 precise). A ray moved into part p's frame starts within `far` of that
+    part (farther parts are skipped), so with cells 2 * far + 2 m apart any hit on another part's
+    copy is beyond `far`: discarded.
+    """
+    spacing = 2.0 * far + 2.0
+    n_parts = len(body.part_bone)
+    side = int(np.ceil(n_parts ** (1 / 3)))
+    cells = np.stack(np.unravel_index(np.arange(n_parts), (side,) * 3), axis=1) - (side - 1) / 2
+    shift = cells * spacing  # (P, 3)
+    part_of_vertex = np.repeat(np.arange(n_parts), np.diff(body.part_vertices))
+    tris = np.ascontiguousarray(body.triangles, dtype=np.uint32)
+    return shift, _scene(body.l_vertices + shift[part_of_vertex], tris, nthreads)
 
 
 METHODS = ("instanced", "rebuild")
@@ -171,18 +192,8 @@ class VirtualLidarSensor:
         self._half_v = np.radians(spec.v_fov_deg) / 2
         if body is not None:
             self._body_tris = np.ascontiguousarray(body.triangles, dtype=np.uint32)
-            # Instanced layout: part p's local mesh shifted to its own cell of a 3D grid around
-            # the origin (small coordinates keep float32 precise). A ray moved into part p's frame
-            # starts within `_far` of that part (farther parts are skipped), so with cells
-            # 2 * _far + 2 m apart any hit on another part's copy is beyond `_far`: discarded.
             self._far = spec.max_range + 2.0
-            spacing = 2.0 * self._far + 2.0
-            n_parts = len(body.part_bone)
-            side = int(np.ceil(n_parts ** (1 / 3)))
-            cells = np.stack(np.unravel_index(np.arange(n_parts), (side,) * 3), axis=1) - (side - 1) / 2
-            self._part_shift = cells * spacing  # (P, 3)
-            part_of_vertex = np.repeat(np.arange(n_parts), np.diff(body.part_vertices))
-            self._instanced = _scene(body.l_vertices + self._part_shift[part_of_vertex], self._body_tris, nthreads)
+            self._part_shift, self._instanced = _instanced_scene(body, self._far, nthreads)
 
     # -- angular boxes -------------------------------------------------------------------------
 
@@ -285,8 +296,10 @@ class VirtualLidarSensor:
         fg[beams[hit]] = True
         return t, fg
 
-    def scan(self, pose: tuple[np.ndarray, np.ndarray] | None, rng: np.random.Generator) -> Scan:
-        """One frame: the body at `pose` (see `true_ranges`), or None for the empty room."""
+    def scan(self, pose: tuple[np.ndarray, np.ndarray] | None, rng: np.random.Generator, frame: int = 0) -> Scan:
+        """One frame: the body at `pose` (see `true_ranges`), or None for the empty room.
+
+        frame: the session frame (the grid is the same in every frame, so it is not used)."""
         t, fg = self.true_ranges(pose)
         valid = (t >= self.spec.min_range) & (t <= self.spec.max_range)
         if self.noise.dropout > 0:
@@ -300,3 +313,136 @@ class VirtualLidarSensor:
         points = np.take(self._s_dirs32, beams, axis=0)  # (P, 3) sensor frame
         points *= r[:, None]
         return Scan(points, fg[beams], beams.astype(np.int32))
+
+
+class ProfileLidarSensor:
+    """A mounted sensor of any scan pattern (`sim.profiles.SensorProfile`) in a static room.
+
+    The same contract as `VirtualLidarSensor` (`scan(pose, rng, frame)` gives one frame's
+    returns), for patterns that are not the ML-X grid: spinning rings, depth-camera pixels, and
+    time-varying patterns whose rays differ every frame (`profile.time_varying`: the room is
+    then cast every frame too; otherwise once, here).
+
+    Which rays may hit the body is decided per body part with a cone: the part's bounding sphere
+    seen from the sensor, plus a margin, so it works at any azimuth (360-degree sensors have no
+    grid to box and wrap around behind). Those rays are cast in the parts' frames against one
+    static instanced scene, as `VirtualLidarSensor`'s "instanced" method does.
+    """
+
+    CONE_MARGIN = np.radians(0.5)
+
+    def __init__(self, profile, mount: Mount, room_mesh: tuple[np.ndarray, np.ndarray] | None,
+                 body: BodyMesh | None = None, noise: LidarNoise = LidarNoise(), *, nthreads: int = 1):
+        self.profile = profile
+        self.spec = profile.spec()
+        self.mount = mount
+        self.noise = noise
+        self.nthreads = nthreads
+        self.body = body
+        self.R = mount.rotation()  # (3, 3) world <- sensor
+        self.origin = np.asarray(mount.position, dtype=np.float64)
+        self._room = None
+        if room_mesh is not None and len(room_mesh[1]):
+            self._room = _scene(room_mesh[0], room_mesh[1], nthreads)
+        self._fixed = None if profile.time_varying else self._rays_of(0)
+        if body is not None:
+            self._far = min(profile.max_range, 30.0) + 2.0  # a body farther than 30 m is not seen
+            self._part_shift, self._instanced = _instanced_scene(body, self._far, nthreads)
+
+    def _rays_of(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s_dirs (N, 3) float32, g_dirs (N, 3) float64, room range (N,) float32) of a frame."""
+        s_dirs = self.profile.directions(frame)
+        g_dirs = s_dirs @ self.R.T
+        room = np.full(len(s_dirs), np.inf, dtype=np.float32)
+        if self._room is not None:
+            rays = np.concatenate([np.broadcast_to(self.origin, g_dirs.shape), g_dirs], axis=1)
+            room = _t_hit(self._room, rays, self.nthreads)
+        return s_dirs.astype(np.float32), g_dirs, room
+
+    def rays(self, frame: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._fixed if self._fixed is not None else self._rays_of(frame)
+
+    def _body_hits(self, g_dirs: np.ndarray, g_positions, g_rotm) -> tuple[np.ndarray, np.ndarray]:
+        """(rays (M,) that hit the body, their range (M,)) for world ray directions (N, 3)."""
+        body = self.body
+        g_vertices = body.pose(g_positions, g_rotm)  # (V, 3)
+        starts = body.part_vertices[:-1]
+        lo, hi = np.minimum.reduceat(g_vertices, starts), np.maximum.reduceat(g_vertices, starts)
+        centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)  # (P, 3), (P,)
+        to_part = centre - self.origin
+        dist = np.linalg.norm(to_part, axis=1)
+        inside = dist <= radius + 1e-3  # the sensor is inside this part's sphere: every ray
+        half = np.where(inside, np.pi, np.arcsin(np.clip(radius / np.maximum(dist, 1e-9), 0.0, 1.0)))
+        cos_lim = np.cos(np.minimum(half + self.CONE_MARGIN, np.pi))  # (P,)
+        u = to_part / np.maximum(dist, 1e-9)[:, None]
+        keep = dist - radius < self._far - 1.0
+        # The whole body's cone first (cheap), then each part's among those rays.
+        b_lo, b_hi = lo.min(axis=0), hi.max(axis=0)
+        b_c, b_r = 0.5 * (b_lo + b_hi), 0.5 * float(np.linalg.norm(b_hi - b_lo))
+        b_d = float(np.linalg.norm(b_c - self.origin))
+        if b_d > b_r + 1e-3:
+            b_cos = np.cos(min(np.arcsin(b_r / b_d) + self.CONE_MARGIN, np.pi))
+            cand = np.flatnonzero(g_dirs @ ((b_c - self.origin) / b_d) >= b_cos)
+        else:
+            cand = np.arange(len(g_dirs))
+        if not len(cand) or not keep.any():
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
+        parts_kept = np.flatnonzero(keep)
+        hit_mask = (g_dirs[cand] @ u[parts_kept].T) >= cos_lim[parts_kept][None, :]  # (M0, P')
+        ray_i, part_j = np.nonzero(hit_mask)
+        beams, parts = cand[ray_i], parts_kept[part_j]
+        if not len(beams):
+            return beams, np.zeros(0, dtype=np.float32)
+        bone_pos = g_positions[body.part_bone]  # (P, 3)
+        R_part = g_rotm[body.part_bone]  # (P, 3, 3) world <- bone
+        o_local = np.einsum("pji,pj->pi", R_part, self.origin - bone_pos) + self._part_shift  # (P, 3)
+        d_local = np.einsum("mji,mj->mi", R_part[parts], g_dirs[beams])  # (M, 3)
+        rays = np.concatenate([o_local[parts], d_local], axis=1).astype(np.float32)  # (M, 6)
+        t = _t_hit(self._instanced, rays, self.nthreads)
+        t = np.where(t < self._far, t, np.inf).astype(np.float32)
+        t_beam = np.full(len(g_dirs), np.inf, dtype=np.float32)
+        np.minimum.at(t_beam, beams, t)
+        hit = np.flatnonzero(np.isfinite(t_beam))
+        return hit, t_beam[hit]
+
+    def true_ranges(self, pose, frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free first-hit range per ray (N,) float32 (inf: none) and body-hit flag (N,)."""
+        _, g_dirs, room = self.rays(frame)
+        t = room.copy()
+        fg = np.zeros(len(t), dtype=bool)
+        if pose is None:
+            return t, fg
+        if self.body is None:
+            raise ValueError("this sensor was made without a body; pass body= to cast one")
+        beams, t_body = self._body_hits(g_dirs, *pose)
+        nearer = t_body < t[beams]
+        t[beams[nearer]] = t_body[nearer]
+        fg[beams[nearer]] = True
+        return t, fg
+
+    def scan(self, pose, rng: np.random.Generator, frame: int = 0) -> Scan:
+        """Frame `frame` of the session: the body at `pose`, or None for the empty room."""
+        s_dirs = self.rays(frame)[0]
+        t, fg = self.true_ranges(pose, frame)
+        valid = (t >= self.profile.min_range) & (t <= self.profile.max_range)
+        if self.noise.dropout > 0:
+            valid &= rng.random(len(t)) >= self.noise.dropout
+        if self.noise.body_dropout > 0:
+            valid &= ~fg | (rng.random(len(t)) >= self.noise.body_dropout)
+        beams = np.flatnonzero(valid)
+        r = t[beams]
+        std = self.noise.range_std + self.noise.range_std_quadratic * np.square(r)
+        if np.any(std > 0):
+            r = r + (std * rng.standard_normal(len(r))).astype(np.float32)
+        points = np.take(s_dirs, beams, axis=0)  # (P, 3) sensor frame
+        points *= r[:, None]
+        return Scan(points, fg[beams], beams.astype(np.int32))
+
+
+def make_sensor(profile, mount: Mount, room_mesh, body: BodyMesh | None = None, noise: LidarNoise = LidarNoise(),
+                *, method: str = "instanced", nthreads: int = 1):
+    """The simulated sensor of a profile: the ML-X grid's own caster for ``grid`` profiles (the
+    sessions it always made), `ProfileLidarSensor` for every other pattern."""
+    if profile.pattern == "grid":
+        return VirtualLidarSensor(profile.spec(), mount, room_mesh, body, noise, method=method, nthreads=nthreads)
+    return ProfileLidarSensor(profile, mount, room_mesh, body, noise, nthreads=nthreads)

@@ -1,7 +1,8 @@
 """The virtual LiDAR as a live source: frames of a clip, looped, at the sensor's rate.
 
 `VirtualLidar(motion, seed).frames()` yields (timestamp, s_points (N, 3) float32) forever (or
-once through the clip with loop=False); timestamps are frame index / 20 Hz and the caller paces
+once through the clip with loop=False); timestamps are frame index / the sensor's rate (20 Hz for
+the default ML-X, `profile=` for another sensor) and the caller paces
 them. `scans()` yields the same frames with their foreground flags, beam indices and ground truth.
 """
 
@@ -89,13 +90,13 @@ class VirtualLidar:
         for i in indices:
             k = i - E
             clip_frame = None if k < 0 else k % Fc
-            scan = rig.scan_clip_frame(clip_frame, rng)
+            scan = rig.scan_clip_frame(clip_frame, rng, i)
             yield SimFrame(
                 i, i / rig.spec.rate_hz, scan.points, scan.foreground, scan.beam_index, clip_frame,
                 None if clip_frame is None else rig.g_positions[clip_frame],
             )
 
     def frames(self) -> Iterator[tuple[float, np.ndarray]]:
-        """(timestamp s, points (N, 3) float32 in the sensor frame), one per 1/20 s of stream time."""
+        """(timestamp s, points (N, 3) float32 in the sensor frame), one per sensor frame period."""
         for f in self.scans():
             yield f.timestamp, f.points

@@ -15,6 +15,7 @@ import numpy as np
 
 from model.sensor import SensorSpec
 from model.skeleton import bandai_skeleton
+from sim.profiles import session_profile
 from sim.room import Room
 
 
@@ -41,6 +42,7 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
     T = session["T_world_sensor"]
     g_pts = s_pts @ T[:3, :3].T + T[:3, 3]
     spec = SensorSpec.from_json(str(session["sensor"]))
+    profile = session_profile(session)
     room = Room.from_json(str(session["room"]))
     floor_y = float(session["floor_y"])
     joints = session["gt_joint_positions"][frame]
@@ -122,12 +124,57 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
                   f"{', '.join(room.props) or 'none'}", fontsize=9)
     top.legend(fontsize=8, loc="best")
 
-    # Range image.
+    ri = fig.add_subplot(grid[1, :])
+    if profile.pattern == "grid":
+        _range_image(fig, ri, spec, s_pts, fg, beams)
+    else:
+        _pattern_image(fig, ri, profile, s_pts, fg)
+    body = json.loads(str(session["body"]))
+    fig.suptitle(f"simulated {profile.name} session (body: "
+                 f"{'original' if all(v == 1.0 for v in body.values()) else 'random'})")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _pattern_image(fig, ax, profile, s_pts: np.ndarray, fg: np.ndarray) -> None:
+    """The frame's returns by direction (azimuth, elevation), coloured by range: the scan pattern
+    as it falls on the room and the performer (outlined dots)."""
+    az = np.degrees(np.arctan2(s_pts[:, 1], s_pts[:, 0]))
+    el = np.degrees(np.arctan2(s_pts[:, 2], np.hypot(s_pts[:, 0], s_pts[:, 1])))
+    r = np.linalg.norm(s_pts, axis=1)
+    sc = ax.scatter(az[~fg], el[~fg], c=r[~fg], s=0.3, cmap="viridis", linewidths=0)
+    ax.scatter(az[fg], el[fg], c="red", s=2, linewidths=0, label=f"performer ({int(fg.sum())} returns)")
+    if fg.any():  # zoomed inset on the performer: the pattern's density where it matters
+        inset = ax.inset_axes([0.78, 0.05, 0.2, 0.9])
+        pad = 2.0
+        box = (az[fg].min() - pad, az[fg].max() + pad, el[fg].min() - pad, el[fg].max() + pad)
+        near = (az > box[0]) & (az < box[1]) & (el > box[2]) & (el < box[3])
+        inset.scatter(az[near & ~fg], el[near & ~fg], c="0.6", s=1, linewidths=0)
+        inset.scatter(az[fg], el[fg], c="red", s=3, linewidths=0)
+        inset.set_xlim(box[1], box[0])
+        inset.set_ylim(box[2], box[3])
+        inset.set_aspect("equal")
+        inset.tick_params(labelsize=6)
+    ax.set_xlim(profile.h_fov_deg / 2, -profile.h_fov_deg / 2)  # the sensor's left on the left
+    ax.set_ylim(min(profile.v_min_deg, -2.0) - 1, profile.v_max_deg + 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("azimuth (°, + is the sensor's left)")
+    ax.set_ylabel("elevation (°)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"{profile.name}: {profile.pattern} pattern, {len(s_pts)} returns this frame "
+                 f"({profile.returns_per_frame} rays, {profile.rate_hz:g} Hz)", fontsize=9)
+    fig.colorbar(sc, ax=ax, label="range (m)", fraction=0.02)
+
+
+def _range_image(fig, ri, spec: SensorSpec, s_pts: np.ndarray, fg: np.ndarray, beams: np.ndarray) -> None:
+    """One pixel per beam of a fixed grid, the performer's beams outlined."""
     img = np.full(spec.n_beams, np.nan)
     img[beams] = np.linalg.norm(s_pts, axis=1)
     mask = np.zeros(spec.n_beams)
     mask[beams[fg]] = 1
-    ri = fig.add_subplot(grid[1, :])
     extent = (-spec.h_fov_deg / 2, spec.h_fov_deg / 2, -spec.v_fov_deg / 2, spec.v_fov_deg / 2)
     im = ri.imshow(img.reshape(spec.rows, spec.cols), cmap="viridis", extent=extent, interpolation="nearest",
                    aspect="equal")
@@ -139,11 +186,4 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
     ri.set_ylabel("elevation (°)")
     ri.set_title(f"range image {spec.rows} x {spec.cols} beams (the performer's beams outlined red)", fontsize=9)
     fig.colorbar(im, ax=ri, label="range (m)", fraction=0.02)
-    body = json.loads(str(session["body"]))
-    fig.suptitle(f"simulated LiDAR session (body: {'original' if all(v == 1.0 for v in body.values()) else 'random'})")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
 

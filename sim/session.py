@@ -20,7 +20,8 @@ from model.rotations import matrix_from_quat
 from model.sensor import SensorSpec
 from model.skeleton import BANDAI_JOINTS
 from sim.body import BodyMesh, BodyShape, body_motion, build_body, estimate_floor, reference_pose
-from sim.lidar import LidarNoise, Mount, Scan, VirtualLidarSensor
+from sim.lidar import LidarNoise, Mount, Scan, make_sensor
+from sim.profiles import SensorProfile, get_profile, grid_profile
 from sim.room import Room, floor_only, random_room
 
 # Foot contact rule (see docs/session-format.md): a foot is planted when its ankle or its toe is
@@ -172,18 +173,26 @@ class Rig:
         pitch_offset_deg: float = 0.0,
         roll_deg: float = 0.0,
         yaw_offset_deg: float = 0.0,
-        noise_std: float = 0.015,
-        dropout: float = 0.01,
+        noise_std: float | None = None,
+        dropout: float | None = None,
         body_dropout: float = 0.0,
         room: str | Room = "random",
         floor_y: float | None = None,
-        spec: SensorSpec = SensorSpec(),
+        spec: SensorSpec | None = None,
         method: str = "instanced",
+        profile: str | SensorProfile | None = None,
     ):
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         if isinstance(empty_frames, bool) or not isinstance(empty_frames, (int, np.integer)) or empty_frames < 0:
             raise ValueError(f"empty_frames must be a non-negative integer, got {empty_frames!r}")
+        # The sensor: a named profile (sim.profiles), or the ML-X grid of `spec` (the default).
+        if profile is not None and spec is not None:
+            raise ValueError("give the sensor as profile= or as spec=, not both")
+        self.profile = get_profile(profile) if profile is not None else grid_profile(spec or SensorSpec())
+        spec = self.profile.spec()
+        noise_std = self.profile.range_std if noise_std is None else noise_std
+        dropout = self.profile.dropout if dropout is None else dropout
         sensor_height = _check_number("sensor_height", sensor_height, 0.1, 5.0)
         distance = _check_number("distance", distance, 0.5, 0.9 * spec.max_range)
         for name, v in (("heading_deg", heading_deg), ("pitch_deg", pitch_deg)):
@@ -221,7 +230,9 @@ class Rig:
         self.placement = place_sensor(
             root_xz, rng, distance=distance, sensor_height=sensor_height, floor_y=self.floor_y,
             body_top=body_top, heading_deg=heading_deg, pitch_deg=pitch_deg,
-            pitch_offset_deg=pitch_offset_deg, roll_deg=roll_deg, yaw_offset_deg=yaw_offset_deg, spec=spec,
+            # a view that is not centred on the horizon (the Mid-360's -7..52 deg) is aimed by its middle
+            pitch_offset_deg=pitch_offset_deg - self.profile.v_centre_deg, roll_deg=roll_deg,
+            yaw_offset_deg=yaw_offset_deg, spec=spec,
         )
         mount = self.placement.mount
         if isinstance(room, Room):
@@ -237,8 +248,8 @@ class Rig:
             self.room = Room((), self.floor_y)
         else:
             raise ValueError(f"room must be 'random', 'floor', 'none' or a Room, got {room!r}")
-        self.noise = LidarNoise(noise_std, dropout, body_dropout)
-        self.sensor = VirtualLidarSensor(spec, mount, self.room.mesh(), self.body, self.noise, method=method)
+        self.noise = LidarNoise(noise_std, dropout, body_dropout, self.profile.range_std_quadratic)
+        self.sensor = make_sensor(self.profile, mount, self.room.mesh(), self.body, self.noise, method=method)
 
     @property
     def n_clip_frames(self) -> int:
@@ -256,16 +267,17 @@ class Rig:
         """(g_positions (J, 3), g_rotm (J, 3, 3)) at clip frame k."""
         return self.g_positions[clip_frame], self.g_rotm[clip_frame]
 
-    def scan_clip_frame(self, clip_frame: int | None, rng: np.random.Generator) -> Scan:
-        """The returns with the body at clip frame k, or of the empty room (None)."""
-        return self.sensor.scan(None if clip_frame is None else self.pose(clip_frame), rng)
+    def scan_clip_frame(self, clip_frame: int | None, rng: np.random.Generator, frame: int = 0) -> Scan:
+        """The returns with the body at clip frame k, or of the empty room (None); `frame` is the
+        session (or stream) frame, which picks the rays of a time-varying pattern."""
+        return self.sensor.scan(None if clip_frame is None else self.pose(clip_frame), rng, frame)
 
     def scan(self, k: int, rng: np.random.Generator | None = None) -> Scan:
         """Session frame k (the first `empty_frames` show the empty room)."""
         if not 0 <= k < self.n_frames:
             raise IndexError(f"frame {k} out of range: the session has {self.n_frames} frames")
         clip_frame = k - self.empty_frames
-        return self.scan_clip_frame(clip_frame if clip_frame >= 0 else None, rng or self.rng)
+        return self.scan_clip_frame(clip_frame if clip_frame >= 0 else None, rng or self.rng, k)
 
     def contacts(self) -> np.ndarray:
         """(F_clip, 2) bool foot contacts (left, right) by the rule above."""
@@ -312,25 +324,28 @@ def simulate_session(
     pitch_offset_deg: float = 0.0,
     roll_deg: float = 0.0,
     yaw_offset_deg: float = 0.0,
-    noise_std: float = 0.015,
-    dropout: float = 0.01,
+    noise_std: float | None = None,
+    dropout: float | None = None,
     body_dropout: float = 0.0,
     room: str | Room = "random",
     floor_y: float | None = None,
-    spec: SensorSpec = SensorSpec(),
+    spec: SensorSpec | None = None,
+    profile: str | SensorProfile | None = None,
 ) -> dict[str, np.ndarray]:
     """Simulate a whole session; returns the arrays of a session file (see docs/session-format.md).
 
     motion: a Motion (resampled to the sensor rate if needed) or a BVH path. body: "original"
     (the clip's skeleton), "random" (drawn from the seed) or a BodyShape. heading_deg None: drawn
     from the seed. room: "random" (from the seed), "floor" (a floor only), "none" or a Room.
-    Everything random comes from `seed`, so a session is reproducible.
+    Everything random comes from `seed`, so a session is reproducible. profile: a sensor profile
+    name (`sim.profiles.PROFILES`) or profile; default the ML-X grid (`spec`). noise_std, dropout
+    None: the profile's.
     """
     rig = Rig(motion, seed=seed, empty_frames=empty_frames, body=body, sensor_height=sensor_height,
               distance=distance, heading_deg=heading_deg, pitch_deg=pitch_deg,
               pitch_offset_deg=pitch_offset_deg, roll_deg=roll_deg, yaw_offset_deg=yaw_offset_deg,
               noise_std=noise_std, dropout=dropout, body_dropout=body_dropout, room=room,
-              floor_y=floor_y, spec=spec)
+              floor_y=floor_y, spec=spec, profile=profile)
     return session_arrays(rig)
 
 
@@ -366,6 +381,7 @@ def session_arrays(rig: Rig) -> dict[str, np.ndarray]:
         "gt_contacts": padded(rig.contacts(), False),
         "empty_frames": np.int64(E),
         "sensor": np.array(rig.spec.to_json()),
+        "sensor_profile": np.array(rig.profile.to_json()),
         "gt_root_positions": padded(gt.l_translations[:, 1].copy(), np.nan),
         "gt_rotations": padded(gt.l_rotations.copy(), np.nan),
         "gt_offsets": gt.skeleton.offsets.copy(),

@@ -19,7 +19,7 @@ from sim.session import Rig, load_session, save_session, simulate_session
 KEYS = {
     "points", "frame_offsets", "foreground", "beam_index", "timestamps", "T_world_sensor", "joint_names",
     "gt_joint_positions", "gt_contacts", "empty_frames", "sensor", "gt_root_positions", "gt_rotations",
-    "gt_offsets", "floor_y", "body", "room", "mount", "lidar", "seed",
+    "gt_offsets", "floor_y", "body", "room", "mount", "lidar", "seed", "sensor_profile",
 }
 
 
