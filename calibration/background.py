@@ -255,7 +255,7 @@ def _check_keys(arrays, keys, what: str) -> None:
 
 
 def background_from_arrays(arrays: dict, spec: SensorSpec | None = None):
-    """Rebuild a ``BeamBackground`` or ``VoxelBackground`` from ``to_arrays`` output."""
+    """Rebuild a ``BeamBackground``, ``VoxelBackground`` or ``SphericalBackground`` from ``to_arrays``."""
     if "kind" not in arrays:
         raise CalibrationError("background arrays have no 'kind'")
     kind = str(np.asarray(arrays["kind"]))
@@ -263,4 +263,8 @@ def background_from_arrays(arrays: dict, spec: SensorSpec | None = None):
         return BeamBackground.from_arrays(arrays, spec)
     if kind == "voxel":
         return VoxelBackground.from_arrays(arrays)
-    raise CalibrationError(f"unknown background kind {kind!r}, expected 'beam' or 'voxel'")
+    if kind == "spherical":
+        from calibration.spherical import SphericalBackground
+
+        return SphericalBackground.from_arrays(arrays)
+    raise CalibrationError(f"unknown background kind {kind!r}, expected 'beam', 'voxel' or 'spherical'")

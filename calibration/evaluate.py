@@ -1,6 +1,7 @@
 """Calibration accuracy over simulated sessions: floor normal, sensor height, foreground P/R.
 
     python -m calibration.evaluate --sessions 20 [--out out/calibration_eval.json] [--seed 0] [--clutter]
+        [--sensor PROFILE] [--background auto|beam|spherical]
 
 Each session is a clip (the simulator's bundled BVH clips, a random window of up to
 ``--max-frames`` frames) on a random body, in a random furnished room, seen by a randomly mounted
@@ -17,6 +18,11 @@ model is fitted on the empty frames. Errors are against the simulator's mount (i
 where the performer (the median horizontal range of the true person returns) is 2-5 m away;
 person detections in the empty frames are counted separately.
 
+``--sensor`` picks the simulated sensor (``sim.profiles``; default the ML-X), at its own rate:
+the window is ``--max-frames`` frames at 20 Hz, as many seconds at the sensor's rate, and range
+noise is drawn around the profile's (2/3 to 4/3 of it). ``--background`` picks the background
+model: auto (per beam for the ML-X grid, spherical bins for any other pattern), beam or spherical.
+
 Targets (issue 3): floor normal error <= 0.5°, height error <= 1 cm, precision >= 98 %,
 recall >= 95 %.
 """
@@ -32,13 +38,10 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from calibration.background import BeamBackground
 from calibration.errors import CalibrationError
 from calibration.ground import estimate_ground
 from calibration.segment import Segmenter
-from calibration.store import Calibration
 from model.bvh import Motion, read_bvh
-from model.sensor import SensorSpec
 
 TARGETS = {"normal_deg": 0.5, "height_cm": 1.0, "precision": 0.98, "recall": 0.95}
 GROUND_FRAMES_WITH_PERSON = 5
@@ -66,14 +69,15 @@ def _floor_errors(estimate, s_up_true: np.ndarray, height_true: float) -> tuple[
     return angle, float((estimate.height - height_true) * 100.0)
 
 
-def _cluttered_session(motion: Motion, rng: np.random.Generator, *, seed: int, empty_frames: int, **mount) -> dict:
+def _cluttered_session(motion: Motion, rng: np.random.Generator, *, seed: int, empty_frames: int, profile=None,
+                       **mount) -> dict:
     """A simulated session with a tall box (a cupboard, a plant) standing right beside the performer's
     area, in the sensor's view and at the performer's range: background the person brushes past."""
-    from sim.lidar import VirtualLidarSensor
+    from sim.lidar import make_sensor
     from sim.room import Box, Room
     from sim.session import PERFORMER_REACH, Rig, session_arrays
 
-    rig = Rig(motion, seed=seed, empty_frames=empty_frames, body="random", room="random", dropout=0.01, **mount)
+    rig = Rig(motion, seed=seed, empty_frames=empty_frames, body="random", room="random", profile=profile, **mount)
     root_xz = rig.g_positions[:, 1][:, [0, 2]]  # (F, 2) pelvis path
     lo, hi = root_xz.min(axis=0) - PERFORMER_REACH, root_xz.max(axis=0) + PERFORMER_REACH
     centre = (lo + hi) / 2
@@ -87,35 +91,39 @@ def _cluttered_session(motion: Motion, rng: np.random.Generator, *, seed: int, e
     box = Box("clutter", (float(xz[0]), rig.floor_y + size[1] / 2, float(xz[1])), tuple(float(v) for v in size),
               float(rng.uniform(-np.pi, np.pi)))
     rig.room = Room(rig.room.boxes + (box,), rig.room.floor_y, rig.room.props + ("clutter",))
-    rig.sensor = VirtualLidarSensor(rig.spec, rig.placement.mount, rig.room.mesh(), rig.body, rig.noise)
+    rig.sensor = make_sensor(rig.profile, rig.placement.mount, rig.room.mesh(), rig.body, rig.noise)
     return session_arrays(rig)
 
 
 def evaluate_session(
-    index: int, *, seed: int = 0, empty: int = 10, max_frames: int = 200, clutter: bool = False
+    index: int, *, seed: int = 0, empty: int = 10, max_frames: int = 200, clutter: bool = False,
+    profile: str = "mlx", background: str = "auto",
 ) -> dict:
+    from calibration.spherical import calibrate_for_profile
+    from sim.profiles import get_profile
     from sim.session import simulate_session
+
+    profile = get_profile(profile)
 
     rng = np.random.default_rng([seed, index])
     clips = _clips()
     clip = clips[index % len(clips)]
-    motion = _window(read_bvh(clip).resample(20.0), max_frames, rng)
+    motion = _window(read_bvh(clip).resample(profile.rate_hz), int(round(max_frames * profile.rate_hz / 20.0)), rng)
     mount = {
         "sensor_height": float(rng.uniform(0.5, 2.5)),
         "distance": float(rng.uniform(2.5, 4.5)),
         "pitch_offset_deg": float(rng.uniform(-8.0, 8.0)),
         "roll_deg": float(rng.uniform(-6.0, 6.0)),
         "yaw_offset_deg": float(rng.uniform(-15.0, 15.0)),
-        "noise_std": float(rng.uniform(0.01, 0.02)),
+        "noise_std": float(rng.uniform(2 / 3, 4 / 3)) * profile.range_std,  # 1-2 cm for the ML-X
     }
     sim_seed = int(rng.integers(0, 2**31))
     if clutter:
-        session = _cluttered_session(motion, rng, seed=sim_seed, empty_frames=empty, **mount)
+        session = _cluttered_session(motion, rng, seed=sim_seed, empty_frames=empty, profile=profile, **mount)
     else:
         session = simulate_session(
-            motion, seed=sim_seed, empty_frames=empty, body="random", room="random", dropout=0.01, **mount
+            motion, seed=sim_seed, empty_frames=empty, body="random", room="random", profile=profile, **mount
         )
-    spec = SensorSpec.from_json(str(session["sensor"]))
     points, offsets, truth = session["points"], session["frame_offsets"], session["foreground"]
     frames = [points[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
     truth_frames = [truth[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
@@ -138,9 +146,8 @@ def evaluate_session(
     row["normal_deg"], row["height_cm"] = _floor_errors(ground_person, s_up_true, height_true)
     row["person_points_in_ground_frames"] = int(sum(truth_frames[i].sum() for i in with_person))
 
-    calibration = (
-        Calibration(sensor=spec).with_ground(ground_person).with_background(BeamBackground(spec).fit(frames[:empty]))
-    )
+    calibration = calibrate_for_profile(frames[:empty], profile, background=background)
+    calibration = calibration.with_ground(ground_person)
     segmenter = Segmenter(calibration)
     tp = fp = fn = 0
     in_range = found = empty_detections = 0
@@ -251,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-frames", type=int, default=200, help="clip frames per session (20 Hz)")
     parser.add_argument("--clutter", action="store_true",
                         help="stand a tall box right beside each performer's area (harder for precision)")
+    parser.add_argument("--sensor", default="mlx", metavar="PROFILE", help="sensor profile (sim.profiles; default mlx)")
+    parser.add_argument("--background", default="auto", choices=("auto", "beam", "spherical"),
+                        help="background model (auto: per beam for a grid, spherical bins otherwise)")
     parser.add_argument("--out", default="out/calibration_eval.json", help="JSON report to write (out/ is git-ignored)")
     args = parser.parse_args(argv)
     if args.sessions < 1:
@@ -259,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(args.sessions):
         rows.append(evaluate_session(i, seed=args.seed, empty=args.empty, max_frames=args.max_frames,
-                                     clutter=args.clutter))
+                                     clutter=args.clutter, profile=args.sensor, background=args.background))
         print(f"session {i + 1}/{args.sessions} done", file=sys.stderr)
     summary = summarise(rows)
     print(format_table(rows, summary))

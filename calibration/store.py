@@ -305,9 +305,17 @@ def _background_from(value, sensor: SensorSpec, base_dir):
     return background_from_arrays(arrays, sensor)
 
 
-def calibrate_empty_room(frames, spec: SensorSpec | None = None, **ground_params) -> Calibration:
-    """Ground plane + per-beam background from empty-room frames (each (N, 3) sensor points):
-    what the REST calls do live, and what offline runs (dataset, infer, evaluate, bench) use."""
+def calibrate_empty_room(frames, spec: SensorSpec | None = None, *, background=None, parameters: dict | None = None,
+                         **ground_params) -> Calibration:
+    """Ground plane + background from empty-room frames (each (N, 3) sensor points): what the REST
+    calls do live, and what offline runs (dataset, infer, evaluate, bench) use.
+
+    background: an unfitted background model to fit (default: the per-beam one of ``spec``; for a
+    sensor that is not a fixed grid, ``calibration.spherical.for_pattern(profile)``).
+    parameters: sections for ``Calibration.parameters`` (e.g. ``{"sensor_profile": "mid360"}``).
+    """
     spec = spec or SensorSpec()
     ground = estimate_ground(frames, **ground_params)
-    return Calibration(sensor=spec).with_ground(ground).with_background(BeamBackground(spec).fit(frames))
+    background = BeamBackground(spec) if background is None else background
+    calibration = Calibration(sensor=spec).with_ground(ground).with_background(background.fit(frames))
+    return calibration.with_parameters(**parameters) if parameters else calibration

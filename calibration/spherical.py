@@ -1,0 +1,246 @@
+"""An empty-room background for any scan pattern: range per spherical bin, not per beam.
+
+``BeamBackground`` needs a beam to come back in the same direction every frame. A Livox
+Mid-360 never fires the same direction twice, a spinning sensor's columns drift with its motor,
+and a depth camera's pixels are not on a regular azimuth/elevation grid. ``SphericalBackground``
+learns the room from the directions the empty frames happened to sample: the sphere around the
+sensor is cut into bins of ``az_bin_deg`` x ``el_bin_deg``, and each bin keeps
+
+- ``range``: the ``quantile`` (near the minimum) of the empty-room ranges that fell in it,
+- ``spread``: a robust noise estimate, ``(median - q10) / 1.2816`` (Gaussian q10 is 1.28 sigma
+  below the median). In a bin crossed by a slanted surface (the floor far away) it also holds
+  the surface's range change across the bin, which makes the bin as cautious as it must be.
+
+A return in bin b at range r is foreground when it is clearly nearer than the room there:
+
+    r < range[b] - (margin + slope * range[b] + spread_k * spread[b]).
+
+A bin the empty frames never sampled (between the sweeps of a sparse non-repeating pattern, or
+between a depth camera's pixels where they fall off the azimuth/elevation grid) borrows the
+nearest cut among its ``neighbourhood`` bins around it. A bin with no room anywhere in its
+neighbourhood (an open door, the sky) has no background, and any return in it is foreground, as
+with a beam that never returned. (Taking the neighbourhood's minimum for every bin, sampled or
+not, was tried: on the ML-X it loses 2-4 points of recall at the feet and silhouette edges, and
+on the Mid-360 it loses more than it gains.)
+
+Bins should be about one ray apart for a fixed pattern (each ray keeps its own bin) and a little
+finer than a frame's spacing for a non-repeating one (the empty frames together fill them):
+``for_pattern`` picks them from a profile. The table covers only the rows and columns the empty
+room sampled (the field of view), so it stays small. Serialises to a flat dict of arrays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from calibration.background import _as_points, _check_keys, _finite, _frames_list
+from calibration.errors import CalibrationError
+
+BIN_FACTOR = 0.75
+Q10_SIGMAS = 1.2816  # a Gaussian's 10 % quantile is this many standard deviations below its median
+
+
+class SphericalBackground:
+    """Range background in azimuth x elevation bins of the sensor frame (see the module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        az_bin_deg: float = 0.5,
+        el_bin_deg: float = 0.5,
+        margin: float = 0.03,
+        slope: float = 0.005,
+        spread_k: float = 2.0,
+        quantile: float = 0.1,
+        neighbourhood: int = 1,
+        min_range: float = 0.1,
+    ):
+        for name, v, lo, hi in (("az_bin_deg", az_bin_deg, 0.01, 10.0), ("el_bin_deg", el_bin_deg, 0.01, 10.0),
+                                ("quantile", quantile, 0.0, 0.5), ("margin", margin, 0.0, 1.0),
+                                ("slope", slope, 0.0, 0.2), ("spread_k", spread_k, 0.0, 10.0)):
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise CalibrationError(f"spherical background {name} must be in [{lo}, {hi}], got {v!r}")
+        if int(neighbourhood) != neighbourhood or not 0 <= neighbourhood <= 5:
+            raise CalibrationError(f"spherical background neighbourhood must be an integer 0-5, got {neighbourhood!r}")
+        self.az_bin_deg = float(az_bin_deg)
+        self.el_bin_deg = float(el_bin_deg)
+        self.margin = float(margin)
+        self.slope = float(slope)
+        self.spread_k = float(spread_k)
+        self.quantile = float(quantile)
+        self.neighbourhood = int(neighbourhood)
+        self.min_range = float(min_range)
+        self.n_az = int(np.ceil(360.0 / self.az_bin_deg - 1e-9))
+        self.n_el = int(np.ceil(180.0 / self.el_bin_deg - 1e-9))
+        self.range: np.ndarray | None = None  # (H, W) float32 over the window, inf where never hit
+        self.spread: np.ndarray | None = None  # (H, W) float32
+        self.window: tuple[int, int] | None = None  # (first elevation row, first azimuth column)
+        self._threshold: np.ndarray | None = None  # (H, W) the foreground cut per bin
+
+    @property
+    def fitted(self) -> bool:
+        return self.range is not None
+
+    # ---- bins -------------------------------------------------------------------------------
+
+    def _bins(self, s_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(elevation row (N,), azimuth column (N,), range (N,)) of finite points (N, 3)."""
+        p = s_points.astype(np.float64)
+        r = np.sqrt(np.einsum("ij,ij->i", p, p))
+        az = np.arctan2(p[:, 1], p[:, 0])
+        el = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-12), -1.0, 1.0))
+        col = np.floor((np.degrees(az) + 180.0) / self.az_bin_deg).astype(np.int64) % self.n_az
+        row = np.clip(np.floor((np.degrees(el) + 90.0) / self.el_bin_deg).astype(np.int64), 0, self.n_el - 1)
+        return row, col, r
+
+    def fit(self, frames) -> SphericalBackground:
+        """Fit on a list of empty frames, each (N, 3) sensor-frame points."""
+        frames = _frames_list(frames)
+        merged = np.concatenate([f[_finite(f)] for f in frames], axis=0)
+        row, col, r = self._bins(merged)
+        keep = r > self.min_range
+        row, col, r = row[keep], col[keep], r[keep]
+        if not len(r):
+            raise CalibrationError("background frames have no returns beyond the sensor's minimum range")
+        r0, r1 = int(row.min()), int(row.max()) + 1
+        if np.unique(col).size > 0.9 * self.n_az:  # a 360-degree sensor: every column, wrapping
+            c0, c1 = 0, self.n_az
+        else:  # a bounded view never straddles the back (azimuth +-180)
+            c0, c1 = int(col.min()), int(col.max()) + 1
+        H, W = r1 - r0, c1 - c0
+        flat = (row - r0) * W + (col - c0)
+        order = np.lexsort((r, flat))  # by bin, then range within the bin
+        flat, r = flat[order], r[order]
+        starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
+        counts = np.diff(np.r_[starts, len(flat)])
+        q_low = r[starts + np.floor(self.quantile * (counts - 1)).astype(np.int64)]
+        q10 = r[starts + np.floor(0.1 * (counts - 1)).astype(np.int64)]
+        median = r[starts + (counts - 1) // 2]
+        rng = np.full(H * W, np.inf)
+        spread = np.zeros(H * W)
+        rng[flat[starts]] = q_low
+        spread[flat[starts]] = (median - q10) / Q10_SIGMAS
+        self.range = rng.reshape(H, W).astype(np.float32)
+        self.spread = spread.reshape(H, W).astype(np.float32)
+        self.window = (r0, c0)
+        self._update_threshold()
+        return self
+
+    def _update_threshold(self) -> None:
+        bg = self.range.astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            cut = bg - (self.margin + self.slope * bg + self.spread_k * self.spread)
+        cut = np.where(np.isfinite(bg), cut, np.inf)
+        if self.neighbourhood:
+            size = 2 * self.neighbourhood + 1
+            wraps = cut.shape[1] == self.n_az
+            near = ndimage.minimum_filter(cut, size=size, mode=("constant", "wrap" if wraps else "constant"),
+                                          cval=np.inf)
+            cut = np.where(np.isfinite(cut), cut, near)  # only bins the empty room never sampled borrow
+        self._threshold = cut
+
+    def foreground_mask(self, s_points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which returns (N, 3) are clearly nearer than the room. Non-finite rows are False."""
+        if not self.fitted:
+            raise CalibrationError("SphericalBackground.foreground_mask called before fit")
+        s_points = _as_points(s_points, "frame")
+        ok = _finite(s_points)
+        mask = np.zeros(len(s_points), dtype=bool)
+        if not ok.any():
+            return mask
+        row, col, r = self._bins(s_points[ok])
+        H, W = self._threshold.shape
+        row, col = row - self.window[0], col - self.window[1]
+        inside = (row >= 0) & (row < H) & (col >= 0) & (col < W)
+        # Outside the window the empty room had no returns at all: no background there.
+        cut = np.full(len(r), np.inf)
+        cut[inside] = self._threshold[row[inside], col[inside]]
+        mask[ok] = (r > self.min_range) & (r < cut)
+        return mask
+
+    # ---- persistence ------------------------------------------------------------------------
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        if not self.fitted:
+            raise CalibrationError("SphericalBackground.to_arrays called before fit")
+        return {
+            "kind": np.array("spherical"),
+            "range": self.range,
+            "spread": self.spread,
+            "window": np.array(self.window, dtype=np.int64),
+            "params": np.array([self.az_bin_deg, self.el_bin_deg, self.margin, self.slope, self.spread_k,
+                                self.quantile, self.neighbourhood, self.min_range]),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> SphericalBackground:
+        _check_keys(arrays, ("range", "spread", "window", "params"), "spherical background")
+        params = np.asarray(arrays["params"], dtype=np.float64)
+        if params.shape != (8,):
+            raise CalibrationError(f"spherical background params have shape {params.shape}, expected (8,)")
+        bg = cls(az_bin_deg=params[0], el_bin_deg=params[1], margin=params[2], slope=params[3],
+                 spread_k=params[4], quantile=params[5], neighbourhood=int(params[6]), min_range=params[7])
+        rng = np.asarray(arrays["range"], dtype=np.float32)
+        spread = np.asarray(arrays["spread"], dtype=np.float32)
+        window = np.asarray(arrays["window"], dtype=np.int64)
+        if rng.ndim != 2 or spread.shape != rng.shape or window.shape != (2,):
+            raise CalibrationError(f"spherical background arrays have shapes range {rng.shape}, spread "
+                                   f"{spread.shape}, window {window.shape}; expected (H, W), (H, W), (2,)")
+        r0, c0 = (int(v) for v in window)
+        if r0 < 0 or c0 < 0 or r0 + rng.shape[0] > bg.n_el or c0 + rng.shape[1] > bg.n_az:
+            raise CalibrationError(f"spherical background window {window.tolist()} + {rng.shape} exceeds the "
+                                   f"{bg.n_el} x {bg.n_az} bins")
+        if np.isnan(rng).any() or (rng <= 0).any():
+            raise CalibrationError("spherical background 'range' has NaN or non-positive entries")
+        bg.range, bg.spread, bg.window = rng, spread, (r0, c0)
+        bg._update_threshold()
+        return bg
+
+
+def for_pattern(profile, **params) -> SphericalBackground:
+    """An unfitted background with bins for a scan pattern (``sim.profiles.SensorProfile`` or any
+    object with ``angular_spacing_deg()``, ``time_varying`` and ``min_range``).
+
+    Fixed patterns: bins one ray apart. Non-repeating ones: three quarters of a frame's spacing,
+    so ten empty frames put several samples in every bin.
+    """
+    az, el = profile.angular_spacing_deg()
+    if profile.time_varying:
+        az, el = BIN_FACTOR * az, BIN_FACTOR * el
+    params.setdefault("min_range", profile.min_range)
+    return SphericalBackground(az_bin_deg=max(az, 0.05), el_bin_deg=max(el, 0.05), **params)
+
+
+def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground_params):
+    """Ground + background of a sensor profile from its empty-room frames -> ``Calibration``.
+
+    background "auto": the per-beam model for a fixed ``grid`` (the ML-X), spherical bins for every
+    other pattern; "beam" or "spherical" to choose. The profile's name goes into the calibration's
+    parameters (``{"sensor_profile": {"name": ...}}``), so it travels with it into recordings.
+    """
+    from calibration.store import calibrate_empty_room
+
+    if background not in ("auto", "beam", "spherical"):
+        raise CalibrationError(f"background must be 'auto', 'beam' or 'spherical', got {background!r}")
+    if background == "beam" and profile.pattern != "grid":
+        raise CalibrationError(f"the per-beam background needs a fixed beam grid; {profile.name!r} is a "
+                               f"{profile.pattern} pattern")
+    use_beam = background == "beam" or (background == "auto" and profile.pattern == "grid")
+    parameters = {"sensor_profile": {"name": profile.name}}
+    eps = segment_eps(profile)
+    if eps > DEFAULT_EPS:
+        parameters["segment"] = {"eps": eps}
+    return calibrate_empty_room(frames, profile.spec(), background=None if use_beam else for_pattern(profile),
+                                parameters=parameters, **ground_params)
+
+
+DEFAULT_EPS = 0.15  # calibration.segment.SegmentConfig.eps, m
+
+
+def segment_eps(profile) -> float:
+    """DBSCAN's neighbourhood for a pattern: the default 15 cm, or 1.75 rays' spacing at 5 m where
+    the rays are farther apart than that (a VLP-16's rings are 2 degrees, 17 cm at 5 m, apart; with
+    15 cm the person falls apart ring by ring). At most 30 cm."""
+    spacing = np.radians(max(profile.angular_spacing_deg()))
+    return float(np.clip(1.75 * 5.0 * spacing, DEFAULT_EPS, 0.3))
