@@ -1,8 +1,16 @@
 """The live pose estimator: rebuilds the model from a checkpoint alone and steps it causally.
 
 Each `step` takes one frame's 256 sampled points (calibrated world) and returns a pose. Only the
-newest frame goes through the point encoder: the features of past frames wait in a ring buffer,
-so the history t-5 ... t-20 costs nothing. z is the prior's mean (0) unless `z="sample"`.
+newest frame goes through the point encoder: the features of past frames wait in a buffer, so
+the history costs nothing. z is the prior's mean (0) unless `z="sample"`.
+
+The history is taken at fixed times back, not frame counts: the config's offsets (0, 5, 10, 15,
+20) count frames of the 20 Hz training data (`HISTORY_RATE_HZ`), so they are 0, 0.25, 0.5, 0.75
+and 1.0 s (the paper's). Each step's frame has a timestamp (the sensor's, seconds; by default
+the step count at 20 Hz), and for each offset the history holds the newest frame at or before
+t - offset (`TIME_TOLERANCE` absorbs timestamp jitter), the oldest frame kept while the stream
+is younger than that. At 20 Hz that is exactly frames t-5 ... t-20; at 10 or 30 Hz the same
+times back, with no special case. Poses come out one per step, at the sensor's rate.
 
 A live step is two graphs at batch 1: the frame encoder, and the pose generator (history fusion,
 condition embeddings, MoE decoder, expanders). `backend` says what runs them:
@@ -41,6 +49,12 @@ SHIPPED = Path(__file__).parent / "weights" / "movin.pt"
 BACKENDS = ("auto", "onnx", "torchscript", "eager")
 ENCODE_INPUTS = ("points", "c1", "g1", "c2", "g2")
 GENERATE_INPUTS = ("feats", "offsets", "present", "x_prev", "g_prev", "z")
+
+
+HISTORY_RATE_HZ = 20.0  # the rate MovinConfig.history's frame offsets count at (the training data's)
+# A frame up to this long after a history target time still counts as at it: a sensor's clock
+# jitters by a millisecond or so, and a 20 Hz frame stamped 0.2497 s back is the one 0.25 s back.
+TIME_TOLERANCE = 2e-3  # s
 
 
 class CheckpointError(ValueError):
@@ -225,15 +239,44 @@ class PoseEstimator:
         model.load_state_dict(ck["state_dict"])
         return cls(model, Normaliser.from_state(ck["normaliser"]), **kwargs)
 
+    @property
+    def history_seconds(self) -> tuple[float, ...]:
+        """How far back each history frame is taken, seconds (0, 0.25, ..., 1.0 for the paper's)."""
+        return tuple(k / HISTORY_RATE_HZ for k in self.cfg.history)
+
     def reset(self) -> None:
-        depth = max(self.cfg.history) + 1
-        self._feats: deque[tuple[np.ndarray, np.ndarray, bool]] = deque(maxlen=depth)
+        # (timestamp, feature, centroid, present) of the frames the history may still need
+        self._feats: deque[tuple[float, np.ndarray, np.ndarray, bool]] = deque()
+        self._steps = 0
+        self.history_times: tuple[float, ...] = ()
         self._g_prev = np.zeros((1, len(self.norm.g_mean)), np.float32)  # normalised: zeros are the mean pose
         self._x_prev = np.zeros((1,) + self.norm.x_mean.shape, np.float32)
         self._centroid = None
 
-    def step(self, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
-        """sampled (N, 3) world, valid (N,) -> PoseFrame of this frame."""
+    def history_frames(self, t: float) -> list[int]:
+        """Indices into the buffer of the history frames for a frame at time t (see the module
+        docstring); the buffer's newest entry is the frame at t."""
+        times = [f[0] for f in self._feats]
+        out = []
+        for back in self.history_seconds:
+            target = t - back + TIME_TOLERANCE
+            i = len(times) - 1
+            while i > 0 and times[i] > target:
+                i -= 1
+            out.append(i)
+        return out
+
+    def _push(self, t: float, entry: tuple) -> None:
+        """Append a frame; forget frames older than the newest one at or before the oldest target."""
+        if self._feats and t <= self._feats[-1][0]:
+            self._feats.clear()  # time went back (a replay that loops): the history starts over
+        self._feats.append((t, *entry))
+        oldest = t - max(self.history_seconds) + TIME_TOLERANCE
+        while len(self._feats) > 1 and self._feats[1][0] <= oldest:
+            self._feats.popleft()
+
+    def step(self, sampled: np.ndarray, valid: np.ndarray, timestamp: float | None = None) -> PoseFrame:
+        """sampled (N, 3) world, valid (N,), timestamp (s; None: step count / 20 Hz) -> PoseFrame."""
         sampled = np.asarray(sampled, dtype=np.float32)
         valid = np.asarray(valid, dtype=bool)
         if sampled.shape != (self.cfg.n_points, 3) or valid.shape != (self.cfg.n_points,):
@@ -250,12 +293,16 @@ class PoseEstimator:
         centred = np.where(valid[:, None], sampled - centroid.astype(np.float32), 0.0).astype(np.float32)
         groups = precompute_groups(centred, valid, sa1=self.cfg.sa1, sa2=self.cfg.sa2)
         feat = self._graphs.encode(centred[None], *(groups[k][None] for k in ("c1", "g1", "c2", "g2")))
-        self._feats.append((feat, centroid.copy(), present))
-        n = len(self._feats)
-        hist = [self._feats[max(0, n - 1 - k)] for k in self.cfg.history]
-        feats = np.stack([h[0] for h in hist])[None]  # (1, H, P)
-        offsets = np.stack([h[1] - centroid for h in hist]).astype(np.float32)[None]  # (1, H, 3)
-        pres = np.array([[float(h[2]) for h in hist]], np.float32)  # (1, H)
+        t = self._steps / HISTORY_RATE_HZ if timestamp is None else float(timestamp)
+        if not np.isfinite(t):
+            raise ValueError(f"step: timestamp must be a finite number of seconds, got {timestamp!r}")
+        self._steps += 1
+        self._push(t, (feat, centroid.copy(), present))
+        hist = [self._feats[i] for i in self.history_frames(t)]
+        self.history_times = tuple(h[0] for h in hist)  # when each history frame was (s), for checks
+        feats = np.stack([h[1] for h in hist])[None]  # (1, H, P)
+        offsets = np.stack([h[2] - centroid for h in hist]).astype(np.float32)[None]  # (1, H, 3)
+        pres = np.array([[float(h[3]) for h in hist]], np.float32)  # (1, H)
         if self.z_mode == "sample":
             z = torch.randn(1, self.cfg.latent, generator=self.generator).numpy()
         else:

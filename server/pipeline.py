@@ -21,6 +21,7 @@ under the data folder (``calibration.store``), fitted from captured frames or re
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from dataclasses import dataclass
@@ -73,6 +74,8 @@ class Pipeline:
 
     def __init__(self, estimator: Any, ik: Any = None, segmenter_factory: Any = None, smoother: Any = None) -> None:
         self.estimator = estimator
+        # An estimator whose step takes the frame's timestamp picks its history by time (issue 16)
+        self._timed = "timestamp" in inspect.signature(estimator.step).parameters
         self.ik = ik
         self.smoother = smoother
         if segmenter_factory is None:
@@ -98,7 +101,8 @@ class Pipeline:
         self._seen = False
         self._reset_pending = True
 
-    def process(self, s_points: np.ndarray, *, estimate: bool = True, coast: bool = False) -> PipelineOutput:
+    def process(self, s_points: np.ndarray, *, estimate: bool = True, coast: bool = False,
+                timestamp: float | None = None) -> PipelineOutput:
         """One frame (N, 3) sensor points -> world points, person mask and (if ``estimate``) pose.
 
         ``coast``: when the person is not found in this frame but was tracked until now, step the
@@ -114,10 +118,11 @@ class Pipeline:
         latency = {"segment": (t1 - t0) * 1e3}
         w_points = np.asarray(seg.world_points, dtype=np.float32)
         foreground = np.asarray(seg.foreground, dtype=bool)
-        pose = self.estimate(seg, latency, coast=coast) if estimate else None
+        pose = self.estimate(seg, latency, coast=coast, timestamp=timestamp) if estimate else None
         return PipelineOutput(w_points, foreground, pose, bool(seg.found), str(seg.reason), latency)
 
-    def estimate(self, seg: Any, latency: dict[str, float] | None = None, *, coast: bool = False) -> Any:
+    def estimate(self, seg: Any, latency: dict[str, float] | None = None, *, coast: bool = False,
+                 timestamp: float | None = None) -> Any:
         """The pose of one segmented frame (model, smoothing, IK), or None without a person.
 
         The part of ``process`` after segmentation; ``movin evaluate`` calls it directly to
@@ -133,7 +138,10 @@ class Pipeline:
             self.estimator.reset()
             if self.smoother is not None:
                 self.smoother.reset()
-        pose = self.estimator.step(seg.sampled, seg.valid)
+        if self._timed and timestamp is not None:  # the sensor's time (s): history at fixed times back
+            pose = self.estimator.step(seg.sampled, seg.valid, timestamp=timestamp)
+        else:
+            pose = self.estimator.step(seg.sampled, seg.valid)
         self._seen = self._seen or found
         t2 = time.perf_counter()
         latency["model"] = (t2 - t1) * 1e3

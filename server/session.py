@@ -327,7 +327,8 @@ class Session:
             self._feed_job(job, frame.s_points)
         state = self.machine.state
         track = state in (SessionState.TRACKING, SessionState.LOST)
-        out = self.pipeline.process(frame.s_points, estimate=track, coast=state == SessionState.TRACKING)
+        out = self.pipeline.process(frame.s_points, estimate=track, coast=state == SessionState.TRACKING,
+                                    timestamp=frame.timestamp)
         if track:
             self._update_tracking(out.found)
         latency = {"queue": (start - frame.received) * 1e3, **out.latency_ms}

@@ -66,7 +66,7 @@ class _StubPipeline:
     def reset(self) -> None:
         self.resets += 1
 
-    def process(self, s_points, *, estimate=True, coast=False):
+    def process(self, s_points, *, estimate=True, coast=False, timestamp=None):
         self.entered.set()
         self.release.wait(5)
         self.calls += 1
