@@ -139,9 +139,45 @@ class SphericalBackground:
                                           cval=np.inf)
             cut = np.where(np.isfinite(cut), cut, near)  # only bins the empty room never sampled borrow
         self._threshold = cut
+        # The per-frame test compares squared ranges (no square root per return): cut^2 where the
+        # cut is positive, -1 (never foreground) where it is not, inf where there is no room.
+        with np.errstate(invalid="ignore"):
+            self._cut2 = np.where(cut > 0, np.square(cut), -1.0).astype(np.float32)
 
     def foreground_mask(self, s_points: np.ndarray) -> np.ndarray:
-        """(N,) bool: which returns (N, 3) are clearly nearer than the room. Non-finite rows are False."""
+        """(N,) bool: which returns (N, 3) are clearly nearer than the room. Non-finite rows are False.
+
+        float32 throughout and squared ranges: a depth camera's frame is 50,000-100,000 returns,
+        and this is the one step that touches all of them (``foreground_mask_naive`` is the
+        float64 reference the tests hold it to).
+        """
+        if not self.fitted:
+            raise CalibrationError("SphericalBackground.foreground_mask called before fit")
+        p = np.asarray(s_points, dtype=np.float32)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise CalibrationError(f"frame has shape {p.shape}, expected (N, 3) points")
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        with np.errstate(invalid="ignore", over="ignore"):
+            h2 = x * x + y * y
+            r2 = h2 + z * z
+            # NaN rows compare False; (0, 0, 0) and too-near returns are not measurements
+            ok = (r2 > np.float32(self.min_range**2)) & (r2 < np.float32(np.inf))
+            az = np.arctan2(y, x)
+            el = np.arctan2(z, np.sqrt(h2))
+        k = np.float32(180.0 / np.pi)
+        H, W = self._cut2.shape
+        col = np.floor((az * k + np.float32(180.0)) * np.float32(1.0 / self.az_bin_deg))
+        row = np.floor((el * k + np.float32(90.0)) * np.float32(1.0 / self.el_bin_deg))
+        col = np.where(ok, col, 0).astype(np.int64) % self.n_az - self.window[1]
+        row = np.where(ok, row, 0).astype(np.int64) - self.window[0]
+        inside = ok & (row >= 0) & (row < H) & (col >= 0) & (col < W)
+        # Outside the window the empty room had no returns at all: no background there.
+        cut2 = np.full(len(p), np.inf, dtype=np.float32)
+        cut2[inside] = self._cut2[row[inside], col[inside]]
+        return ok & (r2 < cut2)
+
+    def foreground_mask_naive(self, s_points: np.ndarray) -> np.ndarray:
+        """``foreground_mask`` in float64, one obvious step at a time (the tests' reference)."""
         if not self.fitted:
             raise CalibrationError("SphericalBackground.foreground_mask called before fit")
         s_points = _as_points(s_points, "frame")
@@ -153,7 +189,6 @@ class SphericalBackground:
         H, W = self._threshold.shape
         row, col = row - self.window[0], col - self.window[1]
         inside = (row >= 0) & (row < H) & (col >= 0) & (col < W)
-        # Outside the window the empty room had no returns at all: no background there.
         cut = np.full(len(r), np.inf)
         cut[inside] = self._threshold[row[inside], col[inside]]
         mask[ok] = (r > self.min_range) & (r < cut)

@@ -8,6 +8,7 @@ live server runs, frame by frame and causally, so offline results are the live r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -72,6 +73,11 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         return src.calibration
     if src.empty_frames <= 0:
         raise ValueError("the input has no empty-room frames to calibrate from: pass --calibration FILE")
+    if src.session is not None and "sensor_profile" in src.session:  # any scan pattern (sim.profiles)
+        from calibration.spherical import calibrate_for_profile
+        from sim.profiles import session_profile
+
+        return calibrate_for_profile(src.frames[: src.empty_frames], session_profile(src.session))
     has_spec = src.session is not None and "sensor" in src.session
     spec = SensorSpec.from_json(str(src.session["sensor"])) if has_spec else None
     from calibration.store import calibrate_empty_room
@@ -82,11 +88,13 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
 # ---- the pipeline, frame by frame --------------------------------------------------------
 
 
-def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0):
+def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0,
+                 timestamps=None):
     """[(frame index, PoseFrame | None, latency_ms)] for frames[start:], causally.
 
     ``rate_hz`` > 0 paces the frames as a sensor does (frame k starts at k / rate_hz, the machine
-    idle in between); 0 runs them back to back.
+    idle in between); 0 runs them back to back. ``timestamps`` (seconds, one per frame): the
+    sensor's, for the model's history (None: counted at 20 Hz).
     """
     from server.pipeline import Pipeline
 
@@ -100,7 +108,7 @@ def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smooth
             if wait > 0:
                 time.sleep(wait)
         t0 = time.perf_counter()
-        res = pipe.process(frames[i])
+        res = pipe.process(frames[i], timestamp=None if timestamps is None else float(timestamps[i]))
         lat = dict(res.latency_ms)
         lat["total"] = (time.perf_counter() - t0) * 1e3
         out.append((i, res.pose, lat))
@@ -151,7 +159,8 @@ def cmd_infer(argv: list[str]) -> int:
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
     ik = None if args.no_ik else FootContactIK(est.skeleton)
     smoother = None if args.no_smoothing else PoseSmoother(est.skeleton)
-    results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother)
+    results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother,
+                           timestamps=src.timestamps)
     motion, first = poses_to_motion([p for _, p, _ in results])
     write_bvh(args.out, motion)
     if args.json:
@@ -176,10 +185,18 @@ def cmd_bench(argv: list[str]) -> int:
     ap.add_argument("--checkpoint")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--distance", type=float, default=3.0)
-    ap.add_argument("--rate", type=float, default=20.0,
-                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only)")
+    ap.add_argument("--rate", type=float, default=None,
+                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only; "
+                         "default: the sensor's, 20 Hz for mlx)")
     ap.add_argument("--json", help="write the JSON here too")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
     args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
+    if args.rate is None:
+        args.rate = profile.rate_hz
     import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
 
     torch.set_num_threads(1)
@@ -187,24 +204,32 @@ def cmd_bench(argv: list[str]) -> int:
     from model.bvh import read_bvh
     from model.ik import FootContactIK
     from model.runtime import PoseEstimator
-    from model.smoothing import PoseSmoother
+    from model.smoothing import PoseSmoother, SmoothingConfig
     from sim.assets import demo_clip_path
     from sim.session import simulate_session
 
-    motion = read_bvh(demo_clip_path(), fps=20)
-    session = simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance)
+    motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
+    session = simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance,
+                               profile=profile)
     off = session["frame_offsets"]
     frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-    calibration = calibrate_empty_room(frames[:10])
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:10])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:10], profile)
     est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
     ik = FootContactIK(est.skeleton)
     clip = frames[10:]
     reps = [clip[i % len(clip)] for i in range(args.frames + 20)]
+    stamps = np.arange(len(reps)) / profile.rate_hz  # the sensor's clock, for the model's history
     name = {"segment": "calibration_apply", "model": "model", "smooth": "smoothing", "ik": "ik", "total": "whole_frame"}
 
     def timed(rate_hz: float) -> tuple[int, int, dict]:
-        results = run_pipeline(reps, calibration, est, ik, smoother=PoseSmoother(est.skeleton),
-                               rate_hz=rate_hz)[20:]  # skip warm-up
+        smoother = PoseSmoother(est.skeleton, SmoothingConfig(rate_hz=profile.rate_hz))
+        results = run_pipeline(reps, calibration, est, ik, smoother=smoother, rate_hz=rate_hz,
+                               timestamps=stamps)[20:]  # skip warm-up
         stages: dict[str, list[float]] = {}
         for _, pose, lat in results:
             if pose is None:
@@ -223,6 +248,8 @@ def cmd_bench(argv: list[str]) -> int:
                     "model_backend": est.backend},
         "frames": n,
         "frames_with_person": n_person,
+        "sensor": profile.name,
+        "returns_per_frame": round(float(np.mean([len(f) for f in clip])), 1),
         "stages_ms": stages,
     }
     if args.rate > 0:
@@ -246,7 +273,7 @@ def _test_clips(motion_dir: Path) -> list[Path]:
     return find_clips(motion_dir, REPO / "data")["test"]
 
 
-def _estimate_live(pipe, segs: list) -> list:
+def _estimate_live(pipe, segs: list, timestamps=None) -> list:
     """Poses of the segmented frames as a live session makes them: coasting through a short
     dropout of the person, lost and reset at `Settings.lost_after` misses (`server.pipeline.Dropout`,
     the session's own rule)."""
@@ -254,8 +281,8 @@ def _estimate_live(pipe, segs: list) -> list:
     from server.settings import Settings
 
     dropout, tracking, poses = Dropout(Settings().lost_after), True, []
-    for seg in segs:
-        poses.append(pipe.estimate(seg, coast=tracking))
+    for k, seg in enumerate(segs):
+        poses.append(pipe.estimate(seg, coast=tracking, timestamp=None if timestamps is None else timestamps[k]))
         if dropout.update(seg.found, tracking=tracking):
             tracking = False
             pipe.reset()
@@ -264,8 +291,11 @@ def _estimate_live(pipe, segs: list) -> list:
     return poses
 
 
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0) -> dict:
-    """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}."""
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, profile=None) -> dict:
+    """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}.
+
+    profile: the simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is
+    resampled to it, and `max_frames` counts 20 Hz frames (the same seconds at any rate)."""
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
     from model.bvh import read_bvh
@@ -275,16 +305,24 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     from model.skeleton import bandai_skeleton
     from model.smoothing import PoseSmoother
     from server.pipeline import Pipeline
+    from sim.profiles import get_profile
     from sim.session import simulate_session
 
-    motion = read_bvh(clip, fps=20)
+    profile = get_profile(profile)
+    motion = read_bvh(clip, fps=profile.rate_hz)
     if max_frames:
-        motion = motion.slice(0, max_frames)
-    session = simulate_session(motion, seed=seed, empty_frames=10, body="original")
+        motion = motion.slice(0, int(round(max_frames * profile.rate_hz / 20.0)))
+    session = simulate_session(motion, seed=seed, empty_frames=10, body="original", profile=profile)
     off = session["frame_offsets"]
     frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
     n_empty = int(session["empty_frames"])
-    calibration = calibrate_empty_room(frames[:n_empty])
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:n_empty])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:n_empty], profile)
+    stamps = session["timestamps"][n_empty:]
     T_clip_cal = session["T_world_sensor"] @ np.linalg.inv(calibration.T_world_sensor)
     R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
     q_R = quat_from_matrix(R)
@@ -302,9 +340,11 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
     for row, (est, use_ik, *smoothing) in estimators.items():
         ik = FootContactIK(sk) if use_ik else None
-        smoother = PoseSmoother(sk, smoothing[0]) if smoothing and smoothing[0] is not None else None
+        smoother = None
+        if smoothing and smoothing[0] is not None:
+            smoother = PoseSmoother(sk, dataclasses.replace(smoothing[0], rate_hz=profile.rate_hz))
         pipe = Pipeline(est, ik, smoother=smoother)  # a new pipeline resets the estimator first
-        poses = _estimate_live(pipe, segs)
+        poses = _estimate_live(pipe, segs, stamps)
         F = len(poses)
         pos = np.full((F, sk.n_joints, 3), np.nan)
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
@@ -341,7 +381,12 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
     args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
     from model.runtime import PoseEstimator
 
@@ -364,14 +409,14 @@ def cmd_evaluate(argv: list[str]) -> int:
     if not args.no_baseline:
         from model.baseline import PointFitBaseline
 
-        estimators["non-learned baseline"] = (PointFitBaseline(), False, smooth)
+        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth)
     from tqdm import tqdm
 
-    accs = {row: MetricAccumulator() for row in estimators}
+    accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
     missing = dict.fromkeys(estimators, 0)
     total = 0
     for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames)
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, profile=profile)
         total += len(res["gt"]["root"])
         for row, pred in res["pred"].items():
             # Frames before the first detection have no pose: they are counted, not scored.
@@ -384,7 +429,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     for row in rows:
         print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
     if args.json:
-        doc = {"clips": [c.name for c in clips], "rows": rows}
+        doc = {"clips": [c.name for c in clips], "sensor": profile.name, "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
     if args.plot:
         plot_per_joint(rows, args.plot)
