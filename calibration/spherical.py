@@ -23,6 +23,13 @@ with a beam that never returned. (Taking the neighbourhood's minimum for every b
 not, was tried: on the ML-X it loses 2-4 points of recall at the feet and silhouette edges, and
 on the Mid-360 it loses more than it gains.)
 
+A non-repeating pattern has one more failure: a new direction that lands on the near side of a
+depth edge (a table's rim, a coat stand) in a bin whose samples all came from the wall behind.
+For those patterns (``room_radius`` > 0) a candidate must also be away from the empty room in 3D:
+farther than ``room_radius + room_slope * r`` from every empty-room return (kept on a
+``room_voxel`` grid, queried with a KD-tree for the few hundred candidates only). That check
+also takes the floor's grazing returns, and costs the feet nothing the floor cut does not.
+
 Bins should be about one ray apart for a fixed pattern (each ray keeps its own bin) and a little
 finer than a frame's spacing for a non-repeating one (the empty frames together fill them):
 ``for_pattern`` picks them from a profile. The table covers only the rows and columns the empty
@@ -55,10 +62,15 @@ class SphericalBackground:
         quantile: float = 0.1,
         neighbourhood: int = 1,
         min_range: float = 0.1,
+        room_radius: float = 0.0,
+        room_slope: float = 0.0,
+        room_voxel: float = 0.03,
     ):
         for name, v, lo, hi in (("az_bin_deg", az_bin_deg, 0.01, 10.0), ("el_bin_deg", el_bin_deg, 0.01, 10.0),
                                 ("quantile", quantile, 0.0, 0.5), ("margin", margin, 0.0, 1.0),
-                                ("slope", slope, 0.0, 0.2), ("spread_k", spread_k, 0.0, 10.0)):
+                                ("slope", slope, 0.0, 0.2), ("spread_k", spread_k, 0.0, 10.0),
+                                ("room_radius", room_radius, 0.0, 1.0), ("room_slope", room_slope, 0.0, 0.2),
+                                ("room_voxel", room_voxel, 0.001, 0.5)):
             if not (np.isfinite(v) and lo <= v <= hi):
                 raise CalibrationError(f"spherical background {name} must be in [{lo}, {hi}], got {v!r}")
         if int(neighbourhood) != neighbourhood or not 0 <= neighbourhood <= 5:
@@ -71,6 +83,11 @@ class SphericalBackground:
         self.quantile = float(quantile)
         self.neighbourhood = int(neighbourhood)
         self.min_range = float(min_range)
+        self.room_radius = float(room_radius)
+        self.room_slope = float(room_slope)
+        self.room_voxel = float(room_voxel)
+        self.room_points: np.ndarray | None = None  # (M, 3) float32, the room on a voxel grid
+        self._tree = None
         self.n_az = int(np.ceil(360.0 / self.az_bin_deg - 1e-9))
         self.n_el = int(np.ceil(180.0 / self.el_bin_deg - 1e-9))
         self.range: np.ndarray | None = None  # (H, W) float32 over the window, inf where never hit
@@ -124,8 +141,18 @@ class SphericalBackground:
         self.range = rng.reshape(H, W).astype(np.float32)
         self.spread = spread.reshape(H, W).astype(np.float32)
         self.window = (r0, c0)
+        if self.room_radius > 0:
+            keys = np.floor(merged / self.room_voxel).astype(np.int64)
+            _, first = np.unique(keys, axis=0, return_index=True)
+            self._set_room(merged[np.sort(first)].astype(np.float32))
         self._update_threshold()
         return self
+
+    def _set_room(self, points: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        self.room_points = points
+        self._tree = cKDTree(points.astype(np.float64)) if len(points) else None
 
     def _update_threshold(self) -> None:
         bg = self.range.astype(np.float64)
@@ -174,7 +201,18 @@ class SphericalBackground:
         # Outside the window the empty room had no returns at all: no background there.
         cut2 = np.full(len(p), np.inf, dtype=np.float32)
         cut2[inside] = self._cut2[row[inside], col[inside]]
-        return ok & (r2 < cut2)
+        return self._away_from_room(p, ok & (r2 < cut2))
+
+    def _away_from_room(self, p: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Clear the candidates within room_radius + room_slope * r of an empty-room return."""
+        if self._tree is None or not mask.any():
+            return mask
+        index = np.flatnonzero(mask)
+        q = p[index].astype(np.float64)
+        radius = self.room_radius + self.room_slope * np.linalg.norm(q, axis=1)
+        distance, _ = self._tree.query(q, k=1, distance_upper_bound=float(radius.max()))
+        mask[index] = distance > radius
+        return mask
 
     def foreground_mask_naive(self, s_points: np.ndarray) -> np.ndarray:
         """``foreground_mask`` in float64, one obvious step at a time (the tests' reference)."""
@@ -192,6 +230,14 @@ class SphericalBackground:
         cut = np.full(len(r), np.inf)
         cut[inside] = self._threshold[row[inside], col[inside]]
         mask[ok] = (r > self.min_range) & (r < cut)
+        if self.room_points is not None and len(self.room_points):
+            index = np.flatnonzero(mask)
+            room = self.room_points.astype(np.float64)
+            for chunk in np.array_split(index, max(1, len(index) // 32)):  # against every room point
+                q = s_points[chunk]
+                radius = self.room_radius + self.room_slope * np.linalg.norm(q, axis=1)
+                nearest = np.sqrt(((q[:, None, :] - room[None]) ** 2).sum(axis=2)).min(axis=1)
+                mask[chunk[nearest <= radius]] = False
         return mask
 
     # ---- persistence ------------------------------------------------------------------------
@@ -205,17 +251,23 @@ class SphericalBackground:
             "spread": self.spread,
             "window": np.array(self.window, dtype=np.int64),
             "params": np.array([self.az_bin_deg, self.el_bin_deg, self.margin, self.slope, self.spread_k,
-                                self.quantile, self.neighbourhood, self.min_range]),
+                                self.quantile, self.neighbourhood, self.min_range, self.room_radius,
+                                self.room_slope, self.room_voxel]),
+            "room_points": np.zeros((0, 3), np.float32) if self.room_points is None else self.room_points,
         }
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> SphericalBackground:
-        _check_keys(arrays, ("range", "spread", "window", "params"), "spherical background")
+        _check_keys(arrays, ("range", "spread", "window", "params", "room_points"), "spherical background")
         params = np.asarray(arrays["params"], dtype=np.float64)
-        if params.shape != (8,):
-            raise CalibrationError(f"spherical background params have shape {params.shape}, expected (8,)")
+        if params.shape != (11,):
+            raise CalibrationError(f"spherical background params have shape {params.shape}, expected (11,)")
         bg = cls(az_bin_deg=params[0], el_bin_deg=params[1], margin=params[2], slope=params[3],
-                 spread_k=params[4], quantile=params[5], neighbourhood=int(params[6]), min_range=params[7])
+                 spread_k=params[4], quantile=params[5], neighbourhood=int(params[6]), min_range=params[7],
+                 room_radius=params[8], room_slope=params[9], room_voxel=params[10])
+        room = np.asarray(arrays["room_points"], dtype=np.float32).reshape(-1, 3)
+        if not np.isfinite(room).all():
+            raise CalibrationError("spherical background room_points are not all finite")
         rng = np.asarray(arrays["range"], dtype=np.float32)
         spread = np.asarray(arrays["spread"], dtype=np.float32)
         window = np.asarray(arrays["window"], dtype=np.int64)
@@ -229,6 +281,8 @@ class SphericalBackground:
         if np.isnan(rng).any() or (rng <= 0).any():
             raise CalibrationError("spherical background 'range' has NaN or non-positive entries")
         bg.range, bg.spread, bg.window = rng, spread, (r0, c0)
+        if bg.room_radius > 0:
+            bg._set_room(room)
         bg._update_threshold()
         return bg
 
@@ -238,11 +292,14 @@ def for_pattern(profile, **params) -> SphericalBackground:
     object with ``angular_spacing_deg()``, ``time_varying`` and ``min_range``).
 
     Fixed patterns: bins one ray apart. Non-repeating ones: three quarters of a frame's spacing,
-    so ten empty frames put several samples in every bin.
+    so ten empty frames put several samples in every bin, and the 3D check against the room
+    (4 cm + 0.5 cm per metre of range).
     """
     az, el = profile.angular_spacing_deg()
     if profile.time_varying:
         az, el = BIN_FACTOR * az, BIN_FACTOR * el
+        params.setdefault("room_radius", 0.04)
+        params.setdefault("room_slope", 0.005)
     params.setdefault("min_range", profile.min_range)
     return SphericalBackground(az_bin_deg=max(az, 0.05), el_bin_deg=max(el, 0.05), **params)
 

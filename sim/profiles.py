@@ -234,10 +234,11 @@ PROFILES: dict[str, SensorProfile] = {
         # precision about 1-3 cm (1 sigma). 1024 x 20 Hz here.
         SensorProfile("os1-64", "rings", 20.0, 360.0, -22.5, 22.5, 0.5, 100.0, 0.015, rows=64, cols=1024,
                       source="Ouster OS1 Rev 7 data sheet (64 channels, 45 deg uniform, 1024x20 mode)"),
-        # Hesai QT128C2X user manual (Q03-en-220810), Specifications: 128 channels over 105.2 deg
-        # (-52.1..+52.1), 360 deg at 0.4 deg azimuth (900 columns), 10 Hz, 0.05-50 m (10 %),
-        # precision 2 cm (1 sigma). Rings uniformly spaced here (the real spacing is near uniform).
-        SensorProfile("qt128", "rings", 10.0, 360.0, -52.1, 52.1, 0.05, 50.0, 0.02, rows=128, cols=900,
+        # Hesai QT128C2X user manual (Q03-en-220810), 1.4 Specifications: 128 channels over
+        # 105.2 deg (-52.6..+52.6), 360 deg at 0.4 deg azimuth (900 columns), 10 Hz, blind zone
+        # 0.05 m, 50 m range, precision 2 cm (1 sigma). The rings are spaced uniformly here; the
+        # real channel table (the manual's appendix) is close to, not exactly, uniform.
+        SensorProfile("qt128", "rings", 10.0, 360.0, -52.6, 52.6, 0.05, 50.0, 0.02, rows=128, cols=900,
                       source="Hesai QT128C2X User Manual Q03-en-220810, 1.4 Specifications"),
         # Velodyne VLP-16 (Puck) data sheet: 16 channels at 2 deg over +-15 deg, 360 deg, 10 Hz at
         # 0.2 deg azimuth (1800 columns), up to 100 m, range accuracy +-3 cm.
