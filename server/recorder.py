@@ -227,6 +227,13 @@ class RecorderStats:
     last_timestamp: float | None = None
 
 
+def _sensor_profile(calibration: Any) -> str | None:
+    """The sensor profile name a calibration was made for (``parameters.sensor_profile.name``)."""
+    params = getattr(calibration, "parameters", None) or {}
+    name = params.get("sensor_profile", {}).get("name") if isinstance(params, dict) else None
+    return str(name) if name else None
+
+
 class Recorder:
     """A hub subscriber that writes one sensor's frames and poses to an MCAP file as they come.
 
@@ -265,6 +272,9 @@ class Recorder:
         }
         if skeleton is not None:
             meta["skeleton"] = json.dumps(skeleton, separators=(",", ":"))
+        profile = _sensor_profile(calibration() if calibration is not None else None)
+        if profile:  # the scan pattern (sim.profiles name), from the calibration (issue 16)
+            meta["sensor_profile"] = profile
         meta.update(extra or {})
         self._writer.add_metadata(FORMAT, meta)
         self._channels = {

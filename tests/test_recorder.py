@@ -635,3 +635,17 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
             compared += 1
     print(f"replay ({what}): {compared} poses, worst joint difference {worst * 1000:.4f} mm")
     assert compared >= 30 and worst < 1e-3
+
+
+def test_the_sensor_profile_travels_in_the_recording(tmp_path):
+    """A calibration made for a sensor profile (issue 16) names it in the recording's metadata and
+    in the calibration document the recording carries."""
+    from calibration.store import Calibration
+
+    cal = Calibration().with_parameters(sensor_profile={"name": "os1-64"})
+    record(tmp_path / "r.mcap", make_frames(3), calibration=lambda: cal)
+    got = read_recording(tmp_path / "r.mcap")
+    assert got.meta["sensor_profile"] == "os1-64"
+    assert got.calibration["parameters"]["sensor_profile"] == {"name": "os1-64"}
+    record(tmp_path / "plain.mcap", make_frames(3))
+    assert "sensor_profile" not in read_recording(tmp_path / "plain.mcap").meta
