@@ -22,16 +22,25 @@ VARIATION_RANGES: dict[str, tuple[float, float]] = {
 }
 
 
-def dataset_variations(rng: np.random.Generator) -> dict:
+def dataset_variations(rng: np.random.Generator, profile=None) -> dict:
     """Keyword arguments for `simulate_session`: seed, body (a random BodyShape), mount, noise, room.
 
     The heading is left to the seed (so a long walk never passes through the sensor) and the
-    room is "random" (drawn from the seed as well).
+    room is "random" (drawn from the seed as well). profile: a sensor profile (`sim.profiles`
+    name or profile) to simulate instead of the ML-X; its range noise scales the drawn noise
+    (the ranges above are the ML-X's 1.5 cm), and the draws are the same as without it.
     """
     draw = {name: float(rng.uniform(lo, hi)) for name, (lo, hi) in VARIATION_RANGES.items()}
-    return {
+    out = {
         "seed": int(rng.integers(0, 2**31 - 1)),
         "body": BodyShape.random(rng),
         "room": "random",
         **draw,
     }
+    if profile is not None:
+        from sim.profiles import PROFILES, get_profile
+
+        profile = get_profile(profile)
+        out["profile"] = profile.name
+        out["noise_std"] *= profile.range_std / PROFILES["mlx"].range_std
+    return out

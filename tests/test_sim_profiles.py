@@ -135,3 +135,14 @@ def test_profile_session_carries_the_profile_and_its_rate():
     assert SensorSpec.from_json(str(s["sensor"])).rate_hz == 10.0
     with pytest.raises(ValueError, match="not both"):
         simulate_session(demo_clip_path(), profile="vlp16", spec=SensorSpec())
+
+
+def test_dataset_variations_take_a_profile():
+    """The dataset builder's set-ups for another sensor: the same draws, that sensor, its noise."""
+    from sim.variations import dataset_variations
+
+    plain = dataset_variations(np.random.default_rng(4))
+    d455 = dataset_variations(np.random.default_rng(4), profile="d455")
+    assert "profile" not in plain and d455["profile"] == "d455"
+    assert d455["distance"] == plain["distance"] and d455["seed"] == plain["seed"]
+    assert d455["noise_std"] == pytest.approx(plain["noise_std"] * PROFILES["d455"].range_std / 0.015)
