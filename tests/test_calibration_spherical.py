@@ -69,7 +69,8 @@ def test_empty_frames_it_never_saw_stay_background(fitted):
 def test_fast_mask_matches_the_naive_one():
     fitted = for_pattern(MID360).fit([_render(k, seed=k)[0] for k in (60, 61)])  # few room points: naive is slow
     pts, truth = _render(33, [sy.person(-0.4, 3.0)], seed=5)
-    pts = np.concatenate([pts[truth], pts[~truth][::8], [[np.nan, 0, 0], [0, 0, 0], [np.inf, 1, 1], [0.05, 0, 0]]]).astype(np.float32)
+    bad = [[np.nan, 0, 0], [0, 0, 0], [np.inf, 1, 1], [0.05, 0, 0]]  # no return, too near
+    pts = np.concatenate([pts[truth], pts[~truth][::8], bad]).astype(np.float32)
     fast, naive = fitted.foreground_mask(pts), fitted.foreground_mask_naive(pts)
     assert (fast != naive).sum() <= 2  # float32 vs float64 on a bin edge
     assert not fast[-4:].any()
@@ -82,7 +83,8 @@ def test_hand_made_sphere_room():
     d = rng.normal(size=(60000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     d = d[np.degrees(np.abs(np.arcsin(d[:, 2]))) < 30]  # the view: +-30 deg of elevation
-    hole = (np.abs(np.degrees(np.arctan2(d[:, 1], d[:, 0])) - 10.2) < 0.45) & (np.abs(np.degrees(np.arcsin(d[:, 2]))) < 0.45)
+    az, el = np.degrees(np.arctan2(d[:, 1], d[:, 0])), np.degrees(np.arcsin(d[:, 2]))
+    hole = (np.abs(az - 10.2) < 0.45) & (np.abs(el) < 0.45)  # one bin the empty room never samples
     bg = SphericalBackground(az_bin_deg=1.0, el_bin_deg=1.0).fit(d[~hole] * 5.0)
     probe = np.array([[np.cos(np.radians(10.2)), np.sin(np.radians(10.2)), 0.0]])  # inside the hole
     assert bg.foreground_mask(probe * 3.0).all() and not bg.foreground_mask(probe * 5.0).any()
