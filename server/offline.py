@@ -141,7 +141,8 @@ def cmd_infer(argv: list[str]) -> int:
         prog="movin infer", description="Run the live pipeline on a session or recording; write BVH."
     )
     ap.add_argument("input", help="session .npz (movin simulate) or recording .mcap")
-    ap.add_argument("-o", "--out", required=True, help="output .bvh (20 Hz, centimetres, Bandai joint names)")
+    ap.add_argument("-o", "--out", required=True,
+                    help="output .bvh (the sensor's rate, centimetres, Bandai joint names)")
     ap.add_argument("--calibration", help="calibration JSON (default: from the input's empty frames or its own)")
     ap.add_argument("--checkpoint", help="model checkpoint (default: the shipped weights)")
     ap.add_argument("--no-ik", action="store_true", help="skip the foot-contact IK")
@@ -161,7 +162,9 @@ def cmd_infer(argv: list[str]) -> int:
     smoother = None if args.no_smoothing else PoseSmoother(est.skeleton)
     results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother,
                            timestamps=src.timestamps)
-    motion, first = poses_to_motion([p for _, p, _ in results])
+    steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
+    fps = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else 20.0  # the sensor's rate
+    motion, first = poses_to_motion([p for _, p, _ in results], fps=fps)
     write_bvh(args.out, motion)
     if args.json:
         Path(args.json).write_text(json.dumps([
