@@ -160,7 +160,6 @@ def _pattern_image(fig, ax, profile, s_pts: np.ndarray, fg: np.ndarray) -> None:
         inset.tick_params(labelsize=6)
     ax.set_xlim(profile.h_fov_deg / 2, -profile.h_fov_deg / 2)  # the sensor's left on the left
     ax.set_ylim(min(profile.v_min_deg, -2.0) - 1, profile.v_max_deg + 1)
-    ax.set_aspect("equal")
     ax.set_xlabel("azimuth (°, + is the sensor's left)")
     ax.set_ylabel("elevation (°)")
     ax.legend(loc="upper left", fontsize=8)
