@@ -300,6 +300,9 @@ def for_pattern(profile, **params) -> SphericalBackground:
         az, el = BIN_FACTOR * az, BIN_FACTOR * el
         params.setdefault("room_radius", 0.04)
         params.setdefault("room_slope", 0.005)
+        # a bin's spread here also holds the surface's range change across it (several
+        # directions), so one spread, not two, is the margin the 3D check leaves room for
+        params.setdefault("spread_k", 1.0)
     params.setdefault("min_range", profile.min_range)
     return SphericalBackground(az_bin_deg=max(az, 0.05), el_bin_deg=max(el, 0.05), **params)
 
@@ -320,19 +323,32 @@ def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground
                                f"{profile.pattern} pattern")
     use_beam = background == "beam" or (background == "auto" and profile.pattern == "grid")
     parameters = {"sensor_profile": {"name": profile.name}}
-    eps = segment_eps(profile)
-    if eps > DEFAULT_EPS:
-        parameters["segment"] = {"eps": eps}
+    segment = segment_parameters(profile)
+    if segment:
+        parameters["segment"] = segment
     return calibrate_empty_room(frames, profile.spec(), background=None if use_beam else for_pattern(profile),
                                 parameters=parameters, **ground_params)
 
 
 DEFAULT_EPS = 0.15  # calibration.segment.SegmentConfig.eps, m
+SPARSE_DEG = 0.9  # a pattern whose rays are farther apart than this (degrees) is sparse
+
+
+def segment_parameters(profile) -> dict:
+    """Segmentation parameters a sparse pattern needs beyond the defaults (tuned on the ML-X's
+    0.63 degree grid), else none.
+
+    Sparse (rays more than 0.9 degrees apart: a VLP-16's 2 degree rings, a Mid-360's 1 degree
+    frame): DBSCAN's neighbourhood grows to 3 ray spacings at 5 m (at most 30 cm; with 15 cm the
+    person falls apart ring by ring), and a cluster of 8 returns may be a person (a Mid-360 sees
+    40-70 returns on a person 4.5 m away, so an arm is a handful).
+    """
+    spacing = max(profile.angular_spacing_deg())
+    if spacing <= SPARSE_DEG:
+        return {}
+    return {"eps": float(np.clip(3.0 * 5.0 * np.radians(spacing), DEFAULT_EPS, 0.3)), "min_cluster_points": 8}
 
 
 def segment_eps(profile) -> float:
-    """DBSCAN's neighbourhood for a pattern: the default 15 cm, or 1.75 rays' spacing at 5 m where
-    the rays are farther apart than that (a VLP-16's rings are 2 degrees, 17 cm at 5 m, apart; with
-    15 cm the person falls apart ring by ring). At most 30 cm."""
-    spacing = np.radians(max(profile.angular_spacing_deg()))
-    return float(np.clip(1.75 * 5.0 * spacing, DEFAULT_EPS, 0.3))
+    """DBSCAN's neighbourhood (m) ``calibrate_for_profile`` gives a pattern."""
+    return float(segment_parameters(profile).get("eps", DEFAULT_EPS))
