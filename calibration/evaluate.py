@@ -39,7 +39,6 @@ import numpy as np
 import open3d as o3d
 
 from calibration.errors import CalibrationError
-from calibration.ground import estimate_ground
 from calibration.segment import Segmenter
 from model.bvh import Motion, read_bvh
 
@@ -99,7 +98,7 @@ def evaluate_session(
     index: int, *, seed: int = 0, empty: int = 10, max_frames: int = 200, clutter: bool = False,
     profile: str = "mlx", background: str = "auto",
 ) -> dict:
-    from calibration.spherical import calibrate_for_profile
+    from calibration.spherical import calibrate_for_profile, ground_for_profile
     from sim.profiles import get_profile
     from sim.session import simulate_session
 
@@ -111,7 +110,8 @@ def evaluate_session(
     motion = _window(read_bvh(clip).resample(profile.rate_hz), int(round(max_frames * profile.rate_hz / 20.0)), rng)
     mount = {
         "sensor_height": float(rng.uniform(0.5, 2.5)),
-        "distance": float(rng.uniform(2.5, 4.5)),
+        # a depth camera that sees less far (the Kinect's 3.86 m) stands nearer
+        "distance": min(float(rng.uniform(2.5, 4.5)), 0.85 * profile.max_range),
         "pitch_offset_deg": float(rng.uniform(-8.0, 8.0)),
         "roll_deg": float(rng.uniform(-6.0, 6.0)),
         "yaw_offset_deg": float(rng.uniform(-15.0, 15.0)),
@@ -137,8 +137,8 @@ def evaluate_session(
     # Ground while the performer stands in view: the first frames of the clip that show them.
     with_person = [i for i in range(empty, len(frames)) if truth_frames[i].any()][:GROUND_FRAMES_WITH_PERSON]
     try:
-        ground_empty = estimate_ground(frames[:empty])
-        ground_person = estimate_ground([frames[i] for i in with_person])
+        ground_empty = ground_for_profile(frames[:empty], profile)
+        ground_person = ground_for_profile([frames[i] for i in with_person], profile)
     except CalibrationError as e:
         row["error"] = str(e)
         return row

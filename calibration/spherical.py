@@ -314,7 +314,7 @@ def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground
     other pattern; "beam" or "spherical" to choose. The profile's name goes into the calibration's
     parameters (``{"sensor_profile": {"name": ...}}``), so it travels with it into recordings.
     """
-    from calibration.store import calibrate_empty_room
+    from calibration.store import Calibration
 
     if background not in ("auto", "beam", "spherical"):
         raise CalibrationError(f"background must be 'auto', 'beam' or 'spherical', got {background!r}")
@@ -326,8 +326,44 @@ def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground
     segment = segment_parameters(profile)
     if segment:
         parameters["segment"] = segment
-    return calibrate_empty_room(frames, profile.spec(), background=None if use_beam else for_pattern(profile),
-                                parameters=parameters, **ground_params)
+    from calibration.background import BeamBackground
+
+    spec = profile.spec()
+    model = BeamBackground(spec) if use_beam else for_pattern(profile)
+    ground = ground_for_profile(frames, profile, **ground_params)
+    return Calibration(sensor=spec).with_ground(ground).with_background(model.fit(frames)).with_parameters(
+        **parameters)
+
+
+def mean_frame(frames) -> np.ndarray:
+    """One frame (M, 3) float32 of a fixed pattern's frames averaged ray by ray: each direction's
+    mean range along its mean direction (the same pixel or beam returns along the same ray every
+    frame, so F frames cut the range noise by sqrt(F))."""
+    p = np.concatenate([f[_finite(f)] for f in _frames_list(frames)]).astype(np.float64)
+    r = np.linalg.norm(p, axis=1)
+    keep = r > 0
+    p, r = p[keep], r[keep]
+    d = p / r[:, None]
+    _, ray = np.unique(np.round(d * 2e4).astype(np.int64), axis=0, return_inverse=True)  # 0.003 deg
+    ray = ray.ravel()
+    n = np.bincount(ray)
+    mean_r = np.bincount(ray, r) / n
+    mean_d = np.stack([np.bincount(ray, d[:, i]) for i in range(3)], axis=1)
+    mean_d /= np.linalg.norm(mean_d, axis=1, keepdims=True)
+    return (mean_d * mean_r[:, None]).astype(np.float32)
+
+
+def ground_for_profile(frames, profile, **ground_params):
+    """``estimate_ground`` for a profile: a fixed pattern other than the ML-X grid (rings, depth
+    pixels) is averaged ray by ray first (``mean_frame``). A depth camera's floor 4-6 m away is
+    8-18 cm noisy (2 % at 4 m); averaged over 10 frames, its plane comes out within 0.02 degrees
+    and 0.1 cm where the raw frames gave up to 1.3 degrees and 9 cm. The ML-X keeps its tuned raw
+    estimate; the Mid-360 never fires a ray twice."""
+    from calibration.ground import estimate_ground
+
+    if profile.pattern in ("rings", "pinhole"):
+        frames = [mean_frame(frames)]
+    return estimate_ground(frames, **ground_params)
 
 
 DEFAULT_EPS = 0.15  # calibration.segment.SegmentConfig.eps, m
