@@ -129,3 +129,19 @@ def test_bins_and_clustering_radius_follow_the_pattern():
     assert mid.az_bin_deg == pytest.approx(0.75 * MID360.angular_spacing_deg()[0])
     assert segment_eps(get_profile("mlx")) == 0.15  # the ML-X keeps the tuned default
     assert 0.25 < segment_eps(get_profile("vlp16")) <= 0.3  # 2 deg rings: 17 cm apart at 5 m
+
+
+def test_a_noisy_depth_camera_floor_from_the_ray_by_ray_mean():
+    """5 cm range noise on every pixel (a D455's at 3 m): the ten empty frames averaged pixel by
+    pixel give the floor within the calibration targets (0.5 deg, 1 cm)."""
+    from calibration.spherical import ground_for_profile, mean_frame
+
+    d455 = get_profile("d455")
+    T_cam = sy.sensor_transform(1.4, np.deg2rad(-20.0), np.deg2rad(3.0))
+    frames = [sy.render(_RosetteFrame(d455, 0), T_cam, ROOM, rng=np.random.default_rng(k), range_noise=0.05)[0]
+              for k in range(10)]
+    assert len(mean_frame(frames)) == pytest.approx(len(frames[0]), rel=0.01)  # one point a pixel
+    ground = ground_for_profile(frames, d455)
+    s_up = T_cam[:3, :3].T @ np.array([0.0, 1.0, 0.0])
+    assert np.degrees(np.arccos(np.clip(ground.plane[:3] @ s_up, -1, 1))) < 0.5
+    assert abs(ground.height - 1.4) < 0.01
