@@ -336,9 +336,10 @@ def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground
 
 
 def mean_frame(frames) -> np.ndarray:
-    """One frame (M, 3) float32 of a fixed pattern's frames averaged ray by ray: each direction's
-    mean range along its mean direction (the same pixel or beam returns along the same ray every
-    frame, so F frames cut the range noise by sqrt(F))."""
+    """One frame (M, 3) float32 of a fixed pattern's frames taken ray by ray: each direction's
+    median range (the same pixel or beam returns along the same ray every frame, so F frames cut
+    the range noise by about sqrt(F); the median, not the mean, so a person crossing a ray in a
+    few of the frames does not drag it off the floor)."""
     p = np.concatenate([f[_finite(f)] for f in _frames_list(frames)]).astype(np.float64)
     r = np.linalg.norm(p, axis=1)
     keep = r > 0
@@ -346,16 +347,18 @@ def mean_frame(frames) -> np.ndarray:
     d = p / r[:, None]
     _, ray = np.unique(np.round(d * 2e4).astype(np.int64), axis=0, return_inverse=True)  # 0.003 deg
     ray = ray.ravel()
-    n = np.bincount(ray)
-    mean_r = np.bincount(ray, r) / n
-    mean_d = np.stack([np.bincount(ray, d[:, i]) for i in range(3)], axis=1)
-    mean_d /= np.linalg.norm(mean_d, axis=1, keepdims=True)
-    return (mean_d * mean_r[:, None]).astype(np.float32)
+    order = np.lexsort((r, ray))
+    ray, r, d = ray[order], r[order], d[order]
+    starts = np.flatnonzero(np.r_[True, ray[1:] != ray[:-1]])
+    counts = np.diff(np.r_[starts, len(ray)])
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2  # the middle one or two
+    median_r = 0.5 * (r[lo] + r[hi])
+    return (d[lo] * median_r[:, None]).astype(np.float32)
 
 
 def ground_for_profile(frames, profile, **ground_params):
     """``estimate_ground`` for a profile: a fixed pattern other than the ML-X grid (rings, depth
-    pixels) is averaged ray by ray first (``mean_frame``). A depth camera's floor 4-6 m away is
+    pixels) is reduced to its ray-by-ray median first (``mean_frame``). A depth camera's floor 4-6 m away is
     8-18 cm noisy (2 % at 4 m); averaged over 10 frames, its plane comes out within 0.02 degrees
     and 0.1 cm where the raw frames gave up to 1.3 degrees and 9 cm. The ML-X keeps its tuned raw
     estimate; the Mid-360 never fires a ray twice."""
