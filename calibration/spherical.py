@@ -365,7 +365,12 @@ def ground_for_profile(frames, profile, **ground_params):
     from calibration.ground import estimate_ground
 
     if profile.pattern in ("rings", "pinhole"):
-        frames = [mean_frame(frames)]
+        try:
+            return estimate_ground([mean_frame(frames)], **ground_params)
+        except CalibrationError:
+            # One point a ray can leave too few on a floor seen only far away (a VLP-16 level at
+            # 1.6 m meets the floor beyond 6 m, with its lowest ring): the frames as they are.
+            pass
     return estimate_ground(frames, **ground_params)
 
 
