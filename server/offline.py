@@ -8,6 +8,7 @@ live server runs, frame by frame and causally, so offline results are the live r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -106,6 +107,11 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         return src.calibration
     if src.empty_frames <= 0:
         raise ValueError("the input has no empty-room frames to calibrate from: pass --calibration FILE")
+    if src.session is not None and "sensor_profile" in src.session:  # any scan pattern (sim.profiles)
+        from calibration.spherical import calibrate_for_profile
+        from sim.profiles import session_profile
+
+        return calibrate_for_profile(src.frames[: src.empty_frames], session_profile(src.session))
     has_spec = src.session is not None and "sensor" in src.session
     spec = SensorSpec.from_json(str(src.session["sensor"])) if has_spec else None
     from calibration.store import calibrate_empty_room
@@ -116,11 +122,13 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
 # ---- the pipeline, frame by frame --------------------------------------------------------
 
 
-def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0):
+def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0,
+                 timestamps=None):
     """[(frame index, PoseFrame | None, latency_ms)] for frames[start:], causally.
 
     ``rate_hz`` > 0 paces the frames as a sensor does (frame k starts at k / rate_hz, the machine
-    idle in between); 0 runs them back to back.
+    idle in between); 0 runs them back to back. ``timestamps`` (seconds, one per frame): the
+    sensor's, for the model's history (None: counted at 20 Hz).
     """
     from server.pipeline import Pipeline
 
@@ -134,7 +142,7 @@ def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smooth
             if wait > 0:
                 time.sleep(wait)
         t0 = time.perf_counter()
-        res = pipe.process(frames[i])
+        res = pipe.process(frames[i], timestamp=None if timestamps is None else float(timestamps[i]))
         lat = dict(res.latency_ms)
         lat["total"] = (time.perf_counter() - t0) * 1e3
         out.append((i, res.pose, lat))
@@ -168,7 +176,8 @@ def cmd_infer(argv: list[str]) -> int:
     )
     ap.add_argument("input", help="session .npz (movin simulate), recording .mcap or a SOURCE such as ros:BAG "
                     "(docs/sensors.md)")
-    ap.add_argument("-o", "--out", required=True, help="output .bvh (20 Hz, centimetres, Bandai joint names)")
+    ap.add_argument("-o", "--out", required=True,
+                    help="output .bvh (the sensor's rate, centimetres, Bandai joint names)")
     ap.add_argument("--calibration", help="calibration JSON (default: from the input's empty frames or its own)")
     ap.add_argument("--empty-frames", type=int, help="the first N frames show the empty room: calibrate from "
                     "them and start after them (default: what the input says, 0 for sensor files)")
@@ -192,8 +201,11 @@ def cmd_infer(argv: list[str]) -> int:
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
     ik = None if args.no_ik else FootContactIK(est.skeleton)
     smoother = None if args.no_smoothing else PoseSmoother(est.skeleton)
-    results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother)
-    motion, first = poses_to_motion([p for _, p, _ in results])
+    results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother,
+                           timestamps=src.timestamps)
+    steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
+    fps = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else 20.0  # the sensor's rate
+    motion, first = poses_to_motion([p for _, p, _ in results], fps=fps)
     write_bvh(args.out, motion)
     if args.json:
         Path(args.json).write_text(json.dumps([
@@ -217,10 +229,18 @@ def cmd_bench(argv: list[str]) -> int:
     ap.add_argument("--checkpoint")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--distance", type=float, default=3.0)
-    ap.add_argument("--rate", type=float, default=20.0,
-                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only)")
+    ap.add_argument("--rate", type=float, default=None,
+                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only; "
+                         "default: the sensor's, 20 Hz for mlx)")
     ap.add_argument("--json", help="write the JSON here too")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
     args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
+    if args.rate is None:
+        args.rate = profile.rate_hz
     import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
 
     torch.set_num_threads(1)
@@ -228,24 +248,32 @@ def cmd_bench(argv: list[str]) -> int:
     from model.bvh import read_bvh
     from model.ik import FootContactIK
     from model.runtime import PoseEstimator
-    from model.smoothing import PoseSmoother
+    from model.smoothing import PoseSmoother, SmoothingConfig
     from sim.assets import demo_clip_path
     from sim.session import simulate_session
 
-    motion = read_bvh(demo_clip_path(), fps=20)
-    session = simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance)
+    motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
+    session = simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance,
+                               profile=profile)
     off = session["frame_offsets"]
     frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-    calibration = calibrate_empty_room(frames[:10])
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:10])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:10], profile)
     est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
     ik = FootContactIK(est.skeleton)
     clip = frames[10:]
     reps = [clip[i % len(clip)] for i in range(args.frames + 20)]
+    stamps = np.arange(len(reps)) / profile.rate_hz  # the sensor's clock, for the model's history
     name = {"segment": "calibration_apply", "model": "model", "smooth": "smoothing", "ik": "ik", "total": "whole_frame"}
 
     def timed(rate_hz: float) -> tuple[int, int, dict]:
-        results = run_pipeline(reps, calibration, est, ik, smoother=PoseSmoother(est.skeleton),
-                               rate_hz=rate_hz)[20:]  # skip warm-up
+        smoother = PoseSmoother(est.skeleton, SmoothingConfig(rate_hz=profile.rate_hz))
+        results = run_pipeline(reps, calibration, est, ik, smoother=smoother, rate_hz=rate_hz,
+                               timestamps=stamps)[20:]  # skip warm-up
         stages: dict[str, list[float]] = {}
         for _, pose, lat in results:
             if pose is None:
@@ -264,6 +292,8 @@ def cmd_bench(argv: list[str]) -> int:
                     "model_backend": est.backend},
         "frames": n,
         "frames_with_person": n_person,
+        "sensor": profile.name,
+        "returns_per_frame": round(float(np.mean([len(f) for f in clip])), 1),
         "stages_ms": stages,
     }
     if args.rate > 0:
@@ -288,7 +318,7 @@ def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> l
     return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
 
 
-def _estimate_live(pipe, segs: list) -> list:
+def _estimate_live(pipe, segs: list, timestamps=None) -> list:
     """Poses of the segmented frames as a live session makes them: coasting through a short
     dropout of the person, lost and reset at `Settings.lost_after` misses (`server.pipeline.Dropout`,
     the session's own rule)."""
@@ -296,8 +326,8 @@ def _estimate_live(pipe, segs: list) -> list:
     from server.settings import Settings
 
     dropout, tracking, poses = Dropout(Settings().lost_after), True, []
-    for seg in segs:
-        poses.append(pipe.estimate(seg, coast=tracking))
+    for k, seg in enumerate(segs):
+        poses.append(pipe.estimate(seg, coast=tracking, timestamp=None if timestamps is None else timestamps[k]))
         if dropout.update(seg.found, tracking=tracking):
             tracking = False
             pipe.reset()
@@ -306,8 +336,13 @@ def _estimate_live(pipe, segs: list) -> list:
     return poses
 
 
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original") -> dict:
-    """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}."""
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
+                  profile=None) -> dict:
+    """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}.
+
+    body: the performer ("original": the clip's own; "random": drawn from the seed). profile: the
+    simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it,
+    and `max_frames` counts 20 Hz frames (the same seconds at any rate)."""
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
     from model.bvh import read_bvh
@@ -317,16 +352,24 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     from model.skeleton import bandai_skeleton
     from model.smoothing import PoseSmoother
     from server.pipeline import Pipeline
+    from sim.profiles import get_profile
     from sim.session import simulate_session
 
-    motion = read_bvh(clip, fps=20)
+    profile = get_profile(profile)
+    motion = read_bvh(clip, fps=profile.rate_hz)
     if max_frames:
-        motion = motion.slice(0, max_frames)
-    session = simulate_session(motion, seed=seed, empty_frames=10, body=body)
+        motion = motion.slice(0, int(round(max_frames * profile.rate_hz / 20.0)))
+    session = simulate_session(motion, seed=seed, empty_frames=10, body=body, profile=profile)
     off = session["frame_offsets"]
     frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
     n_empty = int(session["empty_frames"])
-    calibration = calibrate_empty_room(frames[:n_empty])
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:n_empty])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:n_empty], profile)
+    stamps = session["timestamps"][n_empty:]
     T_clip_cal = session["T_world_sensor"] @ np.linalg.inv(calibration.T_world_sensor)
     R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
     q_R = quat_from_matrix(R)
@@ -344,9 +387,11 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
     for row, (est, use_ik, *smoothing) in estimators.items():
         ik = FootContactIK(sk) if use_ik else None
-        smoother = PoseSmoother(sk, smoothing[0]) if smoothing and smoothing[0] is not None else None
+        smoother = None
+        if smoothing and smoothing[0] is not None:
+            smoother = PoseSmoother(sk, dataclasses.replace(smoothing[0], rate_hz=profile.rate_hz))
         pipe = Pipeline(est, ik, smoother=smoother)  # a new pipeline resets the estimator first
-        poses = _estimate_live(pipe, segs)
+        poses = _estimate_live(pipe, segs, stamps)
         F = len(poses)
         pos = np.full((F, sk.n_joints, 3), np.nan)
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
@@ -389,7 +434,12 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
     args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
     from model.runtime import PoseEstimator
 
@@ -413,14 +463,15 @@ def cmd_evaluate(argv: list[str]) -> int:
     if not args.no_baseline:
         from model.baseline import PointFitBaseline
 
-        estimators["non-learned baseline"] = (PointFitBaseline(), False, smooth)
+        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth)
     from tqdm import tqdm
 
-    accs = {row: MetricAccumulator() for row in estimators}
+    accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
     missing = dict.fromkeys(estimators, 0)
     total = 0
     for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body)
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body,
+                            profile=profile)
         total += len(res["gt"]["root"])
         for row, pred in res["pred"].items():
             # Frames before the first detection have no pose: they are counted, not scored.
@@ -434,7 +485,7 @@ def cmd_evaluate(argv: list[str]) -> int:
         print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
     if args.json:
         doc = {"split": None if args.bvh else args.split, "side": None if args.bvh else args.side, "body": body,
-               "clips": [c.name for c in clips], "rows": rows}
+               "sensor": profile.name, "clips": [c.name for c in clips], "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
     if args.plot:
         plot_per_joint(rows, args.plot)
