@@ -41,32 +41,49 @@ def cmd_bench(argv: list[str]) -> int:
     ap.add_argument("--checkpoint")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--distance", type=float, default=3.0)
-    ap.add_argument("--rate", type=float, default=20.0,
-                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only)")
+    ap.add_argument("--rate", type=float, default=None,
+                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only; "
+                         "default: the sensor's, 20 Hz for mlx)")
     ap.add_argument("--json", help="write the JSON here too")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
     args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
+    if args.rate is None:
+        args.rate = profile.rate_hz
     import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
 
     torch.set_num_threads(1)
     from calibration.store import calibrate_empty_room
     from model.bvh import read_bvh
     from model.runtime import PoseEstimator
+    from model.smoothing import SmoothingConfig
     from sim.assets import demo_clip_path
     from sim.session import simulate_session
     from sim.session_file import SessionFile
     from tracker import build_tracker
 
-    motion = read_bvh(demo_clip_path(), fps=20)
-    session = SessionFile(simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance))
+    motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
+    session = SessionFile(simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance,
+                                           profile=profile))
     frames = session.frames()
-    calibration = calibrate_empty_room(frames[:10])
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:10])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:10], profile)
     est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
     clip = frames[10:]
     reps = [clip[i % len(clip)] for i in range(args.frames + WARM_UP)]
+    stamps = np.arange(len(reps)) / profile.rate_hz  # the sensor's clock, for the model's history
 
     def timed(rate_hz: float) -> tuple[int, int, dict]:
-        tracker = build_tracker(est, calibration=calibration)  # a fresh start, as a new session
-        results = list(tracker.run(reps, rate_hz=rate_hz))[WARM_UP:]
+        tracker = build_tracker(est, calibration=calibration,  # a fresh start, as a new session
+                                smoothing=SmoothingConfig(rate_hz=profile.rate_hz))
+        results = list(tracker.run(reps, stamps, rate_hz=rate_hz))[WARM_UP:]
         n_person, stages = stage_percentiles(results)
         return len(results), n_person, stages
 
@@ -76,6 +93,8 @@ def cmd_bench(argv: list[str]) -> int:
                     "model_backend": est.backend},
         "frames": n,
         "frames_with_person": n_person,
+        "sensor": profile.name,
+        "returns_per_frame": round(float(np.mean([len(f) for f in clip])), 1),
         "stages_ms": stages,
     }
     if args.rate > 0:

@@ -10,6 +10,7 @@ those of the poses a live session makes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -26,10 +27,14 @@ def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> l
     return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
 
 
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original") -> dict:
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
+                  profile=None) -> dict:
     """Simulate one clip, run every estimator through the live tracker -> {"pred": {row: arrays}, "gt": arrays}.
 
-    ``estimators``: {row: (estimator, use_ik, smoothing config or None)}.
+    ``estimators``: {row: (estimator, use_ik, smoothing config or None)}. body: the performer
+    ("original": the clip's own; "random": drawn from the seed). profile: the simulated sensor
+    (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it, and `max_frames`
+    counts 20 Hz frames (the same seconds at any rate).
     """
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
@@ -38,17 +43,25 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     from model.pose import local_translations
     from model.rotations import quat_from_matrix, quat_mul
     from model.skeleton import bandai_skeleton
+    from sim.profiles import get_profile
     from sim.session import simulate_session
     from sim.session_file import SessionFile
     from tracker import build_tracker
 
-    motion = read_bvh(clip, fps=20)
+    profile = get_profile(profile)
+    motion = read_bvh(clip, fps=profile.rate_hz)
     if max_frames:
-        motion = motion.slice(0, max_frames)
-    session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body=body))
+        motion = motion.slice(0, int(round(max_frames * profile.rate_hz / 20.0)))
+    session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body=body, profile=profile))
     frames = session.frames()
     n_empty = session.empty_frames
-    calibration = calibrate_empty_room(frames[:n_empty])
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:n_empty])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:n_empty], profile)
+    stamps = session.timestamps[n_empty:]  # the sensor's clock, for the model's history
     T_clip_cal = session.T_world_sensor @ np.linalg.inv(calibration.T_world_sensor)
     R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
     q_R = quat_from_matrix(R)
@@ -66,8 +79,10 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
     for row, (est, use_ik, *smoothing) in estimators.items():
         config = smoothing[0] if smoothing else None
+        config = None if config is None else dataclasses.replace(config, rate_hz=profile.rate_hz)
         tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False)
-        poses = [tracker.track(seg) for seg in segs]  # a new tracker resets the estimator first
+        # a new tracker resets the estimator first
+        poses = [tracker.track(seg, timestamp=float(t)) for seg, t in zip(segs, stamps, strict=True)]
         F = len(poses)
         pos = np.full((F, sk.n_joints, 3), np.nan)
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
@@ -108,7 +123,12 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
     args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
     from model.runtime import PoseEstimator
 
@@ -132,14 +152,15 @@ def cmd_evaluate(argv: list[str]) -> int:
     if not args.no_baseline:
         from model.baseline import PointFitBaseline
 
-        estimators["non-learned baseline"] = (PointFitBaseline(), False, smooth)
+        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth)
     from tqdm import tqdm
 
-    accs = {row: MetricAccumulator() for row in estimators}
+    accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
     missing = dict.fromkeys(estimators, 0)
     total = 0
     for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body)
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body,
+                            profile=profile)
         total += len(res["gt"]["root"])
         for row, pred in res["pred"].items():
             # Frames before the first detection have no pose: they are counted, not scored.
@@ -153,7 +174,7 @@ def cmd_evaluate(argv: list[str]) -> int:
         print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
     if args.json:
         doc = {"split": None if args.bvh else args.split, "side": None if args.bvh else args.side, "body": body,
-               "clips": [c.name for c in clips], "rows": rows}
+               "sensor": profile.name, "clips": [c.name for c in clips], "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
     if args.plot:
         plot_per_joint(rows, args.plot)

@@ -100,6 +100,11 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         return src.calibration
     if src.empty_frames <= 0:
         raise ValueError("the input has no empty-room frames to calibrate from: pass --calibration FILE")
+    if src.session is not None and "sensor_profile" in src.session:  # any scan pattern (sim.profiles)
+        from calibration.spherical import calibrate_for_profile
+        from sim.profiles import session_profile
+
+        return calibrate_for_profile(src.frames[: src.empty_frames], session_profile(src.session.arrays))
     spec = src.session.sensor if src.session is not None else None
     from calibration.store import calibrate_empty_room
 
@@ -145,7 +150,8 @@ def cmd_infer(argv: list[str]) -> int:
     )
     ap.add_argument("input", help="session .npz (movin simulate), recording .mcap or a SOURCE such as ros:BAG "
                     "(docs/sensors.md)")
-    ap.add_argument("-o", "--out", required=True, help="output .bvh (20 Hz, centimetres, Bandai joint names)")
+    ap.add_argument("-o", "--out", required=True,
+                    help="output .bvh (the sensor's rate, centimetres, Bandai joint names)")
     ap.add_argument("--calibration", help="calibration JSON (default: from the input's empty frames or its own)")
     ap.add_argument("--empty-frames", type=int, help="the first N frames show the empty room: calibrate from "
                     "them and start after them (default: what the input says, 0 for sensor files)")
@@ -169,7 +175,9 @@ def cmd_infer(argv: list[str]) -> int:
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
     tracker = build_tracker(est, ik=not args.no_ik, smoothing=not args.no_smoothing, lost_after=args.lost_after)
     results = infer(src, calibration, tracker)
-    motion, first = poses_to_motion([r.pose for r in results])
+    steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
+    fps = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else 20.0  # the sensor's rate
+    motion, first = poses_to_motion([r.pose for r in results], fps=fps)
     write_bvh(args.out, motion)
     if args.json:
         Path(args.json).write_text(json.dumps([

@@ -198,6 +198,13 @@ class RecorderStats:
     last_timestamp: float | None = None
 
 
+def _sensor_profile(calibration: Any) -> str | None:
+    """The sensor profile name a calibration was made for (``parameters.sensor_profile.name``)."""
+    params = getattr(calibration, "parameters", None) or {}
+    name = params.get("sensor_profile", {}).get("name") if isinstance(params, dict) else None
+    return str(name) if name else None
+
+
 class Recorder:
     """A hub subscriber that writes one sensor's frames and poses to an MCAP file as they come.
 
@@ -206,7 +213,10 @@ class Recorder:
     """
 
     def __init__(self, path: str | os.PathLike[str], sensor: str, *, skeleton: dict[str, Any] | None = None,
-                 flush_interval: float = 0.5, max_queue: int = 200, extra: dict[str, str] | None = None) -> None:
+                 calibration: Any = None, flush_interval: float = 0.5, max_queue: int = 200,
+                 extra: dict[str, str] | None = None) -> None:
+        """``calibration``: the one in force when the take starts, for the metadata only (its sensor
+        profile); each frame's own comes with the frame (``FrameResult.calibration``)."""
         if not flush_interval > 0:
             raise ValueError(f"Recorder: flush_interval must be > 0 s, got {flush_interval!r}")
         self.path = Path(path)
@@ -229,6 +239,9 @@ class Recorder:
         }
         if skeleton is not None:
             meta["skeleton"] = json.dumps(skeleton, separators=(",", ":"))
+        profile = _sensor_profile(calibration)
+        if profile:  # the scan pattern (sim.profiles name), from the calibration (issue 16)
+            meta["sensor_profile"] = profile
         meta.update(extra or {})
         self._writer.add_metadata(FORMAT, meta)
         self._channels = {

@@ -101,7 +101,8 @@ class Recordings:
                 raise Conflict(f"sensor {sensor!r} is already recording ({self._active[sensor][0]})")
             self.dir.mkdir(parents=True, exist_ok=True)
             rid = self._new_id(sensor)
-            recorder = Recorder(self.dir / f"{rid}.mcap", sensor, skeleton=skeleton)
+            recorder = Recorder(self.dir / f"{rid}.mcap", sensor, skeleton=skeleton,
+                                calibration=None if session is None else session.calibration)
             handle = self.hub.subscribe(sensor, recorder)
             self._active[sensor] = (rid, recorder, handle)
         log.info("recording %s started", rid)

@@ -138,3 +138,25 @@ def test_the_seams_are_typed_protocols():
     assert tracker.smoother is None and isinstance(tracker.ik, FootContactIK)
     with pytest.raises(ValueError, match="lost_after"):
         LiveTracker(est, lost_after=0)
+
+
+def test_the_frames_timestamp_reaches_an_estimator_that_keeps_history_by_time(calibrated):
+    """The shipped model takes `timestamp=` (its history at fixed times back, issue 16); the tracker
+    hands it each frame's, in `step` and in `track`; an estimator without the parameter gets none."""
+
+    class Timed(FakeEstimator):
+        def __init__(self):
+            super().__init__()
+            self.stamps = []
+
+        def step(self, sampled, valid, timestamp=None):
+            self.stamps.append(timestamp)
+            return super().step(sampled, valid)
+
+    sc, calibration = calibrated
+    est = Timed()
+    list(LiveTracker(est, calibration=calibration).run(sc.people[:3], [7.0, 7.05, 7.1]))
+    LiveTracker(est).track(Segmenter(calibration).apply(sc.people[3]), timestamp=9.5)
+    assert est.stamps == [7.0, 7.05, 7.1, 9.5]
+    plain = FakeEstimator()
+    assert LiveTracker(plain, calibration=calibration).step(sc.people[0], 3.0).pose is not None and plain.steps == 1

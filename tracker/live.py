@@ -28,6 +28,7 @@ calibration it was segmented with.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -78,6 +79,8 @@ class LiveTracker:
         if isinstance(lost_after, bool) or not isinstance(lost_after, int) or lost_after < 1:
             raise ValueError(f"LiveTracker: lost_after must be an integer >= 1, got {lost_after!r}")
         self.estimator = estimator
+        # An estimator whose step takes the frame's timestamp picks its history by time (issue 16)
+        self._timed = "timestamp" in inspect.signature(estimator.step).parameters
         self.ik = ik
         self.smoother = smoother
         self.lost_after = lost_after
@@ -132,7 +135,7 @@ class LiveTracker:
         t0 = time.perf_counter()
         seg = segmenter.apply(s_points)
         latency = {"segment": (time.perf_counter() - t0) * 1e3}
-        pose = self.track(seg, latency) if estimate else None
+        pose = self.track(seg, latency, timestamp=float(timestamp)) if estimate else None
         return FrameResult(
             self.sensor, self.steps - 1, float(timestamp), s_points,
             np.asarray(seg.world_points, dtype=np.float32), np.asarray(seg.foreground, dtype=bool), pose, latency,
@@ -140,16 +143,18 @@ class LiveTracker:
             calibration=calibration,
         )
 
-    def track(self, seg: Segmentation, latency: dict[str, float] | None = None) -> PoseFrame | None:
+    def track(self, seg: Segmentation, latency: dict[str, float] | None = None, *,
+              timestamp: float | None = None) -> PoseFrame | None:
         """The pose of one segmented frame under the lost/found rule (the part of ``step`` after
         segmentation; ``movin evaluate`` segments each clip once for all its rows and calls this).
-        Stage times go into ``latency`` if given."""
+        Stage times go into ``latency`` if given; ``timestamp`` (s, the sensor's) goes to an
+        estimator that keeps its history by time (None: it counts steps)."""
         if self._rule_reset:
             self._rule_reset = False
             self.misses, self.lost = 0, False
         found = bool(seg.found)
-        pose = self._estimate(seg, {} if latency is None else latency) if found or (self._seen and not self.lost) \
-            else None
+        coast = self._seen and not self.lost
+        pose = self._estimate(seg, {} if latency is None else latency, timestamp) if found or coast else None
         if found:
             self.misses, self.lost = 0, False
         else:
@@ -159,13 +164,16 @@ class LiveTracker:
                 self.reset()  # the next person starts from a fresh pose history
         return pose
 
-    def _estimate(self, seg: Segmentation, latency: dict[str, float]) -> PoseFrame:
+    def _estimate(self, seg: Segmentation, latency: dict[str, float], timestamp: float | None) -> PoseFrame:
         t1 = time.perf_counter()
         if self._history_reset:
             self._history_reset = False
             for stage in (self.estimator, self.smoother, self.ik):
                 _reset(stage)
-        pose = self.estimator.step(seg.sampled, seg.valid)
+        if self._timed and timestamp is not None:  # the sensor's time (s): history at fixed times back
+            pose = self.estimator.step(seg.sampled, seg.valid, timestamp=timestamp)
+        else:
+            pose = self.estimator.step(seg.sampled, seg.valid)
         self._seen = self._seen or bool(seg.found)
         t2 = time.perf_counter()
         latency["model"] = (t2 - t1) * 1e3

@@ -30,7 +30,9 @@ class Estimator(Protocol):
     def reset(self) -> None: ...
 
     def step(self, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
-        """sampled (N, 3) world points of the person, valid (N,) bool -> this frame's pose."""
+        """sampled (N, 3) world points of the person, valid (N,) bool -> this frame's pose. An
+        estimator whose ``step`` also takes ``timestamp=`` (seconds, the sensor's clock; the shipped
+        model keeps its point history by time) gets each frame's."""
         ...
 
 
