@@ -221,7 +221,8 @@ def atomic_write(path: Path, payload: bytes) -> None:
 # A document that loads must also run: a sensor 1e308 m away or a NaN margin would silently stop
 # every frame from finding the person.
 MAX_TRANSLATION_M = 1000.0
-_SENSOR_BOUNDS = {"h_fov_deg": (1e-3, 360.0), "v_fov_deg": (1e-3, 180.0), "rows": (1, 4096), "cols": (1, 4096),
+MAX_BEAMS = 1 << 22  # rows x cols of a sensor grid (a Mid-360 frame is 1 x 20,000, a D455 480 x 848)
+_SENSOR_BOUNDS = {"h_fov_deg": (1e-3, 360.0), "v_fov_deg": (1e-3, 180.0), "rows": (1, 4096), "cols": (1, 65536),
                   "rate_hz": (0.1, 1000.0), "max_range": (0.01, 1000.0), "min_range": (0.0, 1000.0)}
 _GROUND_BOUNDS = {"height": (-100.0, 100.0), "pitch": (-np.pi, np.pi), "roll": (-np.pi, np.pi),
                   "rms": (0.0, 100.0), "n_inliers": (0, 2**63 - 1)}
@@ -272,6 +273,9 @@ def _sensor_from(value) -> SensorSpec:
         raise CalibrationError(f"calibration 'sensor' is invalid: {e}") from e
     for name, bounds in _SENSOR_BOUNDS.items():
         _in_range(getattr(spec, name), bounds, f"sensor.{name}", integer=name in ("rows", "cols"))
+    if spec.rows * spec.cols > MAX_BEAMS:  # a per-beam grid is allocated from these: bound its size
+        raise CalibrationError(f"calibration 'sensor.rows' x 'sensor.cols' must be at most {MAX_BEAMS}, "
+                               f"got {spec.rows} x {spec.cols}")
     if not spec.min_range < spec.max_range:
         raise CalibrationError(f"calibration 'sensor.min_range' {spec.min_range!r} is not below "
                                f"'sensor.max_range' {spec.max_range!r}")

@@ -145,3 +145,18 @@ def test_a_noisy_depth_camera_floor_from_the_ray_by_ray_mean():
     s_up = T_cam[:3, :3].T @ np.array([0.0, 1.0, 0.0])
     assert np.degrees(np.arccos(np.clip(ground.plane[:3] @ s_up, -1, 1))) < 0.5
     assert abs(ground.height - 1.4) < 0.01
+
+
+def test_every_profile_sensor_passes_the_calibration_document_checks():
+    """A calibration document of any simulated profile is accepted by the server's checks (which
+    bound the beam grid a document may ask for)."""
+    import json
+
+    from calibration.store import _sensor_from
+    from sim.profiles import PROFILES, get_profile
+
+    for name in PROFILES:
+        spec = get_profile(name).spec()
+        assert _sensor_from(json.loads(spec.to_json())) == spec, name
+    with pytest.raises(CalibrationError, match="at most"):
+        _sensor_from({**json.loads(spec.to_json()), "rows": 4096, "cols": 65536})
