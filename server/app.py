@@ -1,12 +1,13 @@
 """The FastAPI application: ``create_app(settings) -> FastAPI``.
 
 Routes are thin: each one validates its input (pydantic models with bounds, so malformed requests get
-4xx), then calls into ``Server`` (the live state: sessions, hub, metrics, calibrations) and maps the
-errors the lower layers raise to HTTP statuses::
+4xx), then calls into ``Server`` (the live state: sessions, hub, metrics, calibrations). The errors the
+lower layers raise become HTTP statuses here and only here, in one table (``HTTP_STATUS``)::
 
-    CalibrationError (bad document, no floor in view)    -> 422
-    SessionBusy / InvalidTransition / no frames yet       -> 409
-    unknown sensor                                        -> 404
+    CalibrationError (bad document, no floor in view), RecordingError    -> 422
+    SessionBusy, InvalidTransition, server.errors.Conflict                -> 409
+    server.errors.NotFound (unknown sensor or recording)                  -> 404
+    server.errors.Failed                                                  -> 500
 
 Outputs plug into the hub: ``server.viewer``, ``server.recordings`` and ``server.vmc`` each expose
 ``install(app, hub, settings)``, called here when the module exists. ``app.state.movin`` is the
@@ -33,32 +34,42 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
+from calibration.errors import CalibrationError
 from server import ingest, stream, validation
 from server.auth import authorize_websocket, require_token
+from server.errors import Conflict, Failed, NotFound
 from server.hub import Hub
 from server.limits import RequestGuard, body_limits
 from server.metrics import Metrics, labels
-from server.pipeline import Calibrator, Pipeline, load_estimator, make_smoother
 from server.protocol import PROTOCOL_VERSION, skeleton_message
+from server.recorder import RecordingError
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
+from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_smoother
 
 log = logging.getLogger(__name__)
 
 VERSION = "0.1.0"
 OUTPUT_MODULES = ("server.viewer", "server.recordings", "server.vmc")
 
-EstimatorFactory = Callable[[], tuple[Any, Any]]  # () -> (estimator, ik or None)
+HTTP_STATUS: dict[type[Exception], int] = {
+    NotFound: 404, Conflict: 409, SessionBusy: 409, InvalidTransition: 409,
+    CalibrationError: 422, RecordingError: 422, Failed: 500,
+}
+
+EstimatorFactory = Callable[[], tuple[Estimator, PoseFilter | None]]  # () -> (estimator, ik or None)
 
 
 class Server:
     """Everything live: one per app. Thread-safe where the pipeline threads touch it."""
 
     def __init__(self, settings: Settings, *, estimator_factory: EstimatorFactory | None = None,
-                 segmenter_factory: Any = None) -> None:
+                 segmenter_factory: SegmenterFactory | None = None) -> None:
         self.settings = settings
         self.hub = Hub()
         self.metrics = Metrics()
+        from calibration.calibrator import Calibrator
+
         self.calibrator = Calibrator(settings.calibration_dir)
         self.encode_cache = stream.EncodeCache()
         self.started = time.time()
@@ -66,7 +77,7 @@ class Server:
         self.on_shutdown: list[Callable[[], Any]] = []
         self._estimator_factory = estimator_factory or (lambda: load_estimator(settings.checkpoint))
         self._segmenter_factory = segmenter_factory
-        self._spare: list[tuple[Any, Any]] = []
+        self._spare: list[tuple[Estimator, PoseFilter | None]] = []
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()  # short critical sections only (the event loop takes it)
         self._create_lock = threading.Lock()
@@ -122,12 +133,12 @@ class Server:
                 spare = self._spare.pop() if self._spare else None
             estimator, ik = spare if spare is not None else self._estimator_factory()
             smoother = make_smoother(estimator) if self.settings.smoothing else None
-            pipeline = Pipeline(estimator, ik, self._segmenter_factory, smoother)
+            tracker = LiveTracker(estimator, ik=ik, smoother=smoother, segmenter_factory=self._segmenter_factory,
+                                  lost_after=self.settings.lost_after, sensor=sensor)
             session = Session(
-                sensor, hub=self.hub, metrics=self.metrics, pipeline=pipeline, calibrator=self.calibrator,
+                sensor, hub=self.hub, metrics=self.metrics, tracker=tracker, calibrator=self.calibrator,
                 queue_size=self.settings.session_queue, recent_frames=self.settings.recent_frames,
-                lost_after=self.settings.lost_after, capture_timeout_s=self.settings.capture_timeout_s,
-                calibration=self.calibrator.load(sensor),
+                capture_timeout_s=self.settings.capture_timeout_s, calibration=self.calibrator.load(sensor),
             )
             session.start()
             with self._lock:
@@ -263,14 +274,10 @@ def _summary(server: Server, sensor: str, calibration: Any) -> dict[str, Any]:
     return out
 
 
-def _calibration_error(e: Exception) -> HTTPException:
-    return HTTPException(422, str(e))
-
-
 # --- the app -------------------------------------------------------------------------------------
 
 def create_app(settings: Settings | None = None, *, estimator_factory: EstimatorFactory | None = None,
-               segmenter_factory: Any = None, sources: list[Any] | None = None) -> FastAPI:
+               segmenter_factory: SegmenterFactory | None = None, sources: list[Any] | None = None) -> FastAPI:
     """The MOVIN server app. ``estimator_factory`` and ``segmenter_factory`` exist for tests;
     production uses the shipped model (``Settings.checkpoint``) and ``calibration.segment``.
     ``sources`` are started with the app (see ``server.sources``)."""
@@ -308,10 +315,19 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
     app.add_middleware(RequestGuard, token=settings.token, max_body_bytes=settings.max_body_bytes,
                        limits=body_limits(settings))
     validation.install(app)
+    for error, status in HTTP_STATUS.items():
+        app.add_exception_handler(error, _status_handler(status))
     app.include_router(_api(server))
     _websockets(app, server)
     _install_outputs(app, server)
     return app
+
+
+def _status_handler(status: int) -> Callable[[Any, Exception], Any]:
+    async def handler(request: Any, error: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(error)}, status_code=status)
+
+    return handler
 
 
 async def _call(callback: Callable[[], Any]) -> None:
@@ -375,18 +391,13 @@ def _api(server: Server) -> APIRouter:
                 dependencies=[Depends(require_token)],
                 responses={409: {"description": "Capture running"}, 422: {"description": "Invalid document"}})
     def put_calibration(sensor: str = SensorName, document: dict[str, Any] = Body(...)) -> dict[str, Any]:
-        from calibration.errors import CalibrationError
-
-        try:
-            calibration = server.calibrator.from_document(sensor, document)
-        except CalibrationError as e:
-            raise _calibration_error(e) from None
+        calibration = server.calibrator.from_document(sensor, document)
         session = server.session(sensor)
         if session is not None:
             _busy_guard(session)
         server.calibrator.save(sensor, calibration)
         if session is not None:
-            _apply(session, calibration)
+            session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
 
     @router.delete("/sensors/{sensor}/calibration", status_code=204, tags=["calibration"],
@@ -399,7 +410,7 @@ def _api(server: Server) -> APIRouter:
         existed = server.calibrator.delete(sensor)
         if session is not None:
             existed = existed or session.calibration is not None
-            _apply(session, None)
+            session.set_calibration(None)
         if not existed:
             raise HTTPException(404, f"sensor {sensor!r} has no calibration")
 
@@ -410,20 +421,15 @@ def _api(server: Server) -> APIRouter:
     async def estimate_ground(
         sensor: str = SensorName, request: GroundRequest = Body(default_factory=_defaults(GroundRequest)),
     ) -> dict[str, Any]:
-        from calibration.errors import CalibrationError
-
         session = get_session(sensor)
         frames = session.recent_frames(request.frames)
         if not frames:
             raise HTTPException(409, f"sensor {sensor!r} has sent no frames yet")
         _busy_guard(session)
         params = request.model_dump(exclude={"frames"})
-        try:
-            calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
-                                                  ground=True, background=False, **params)
-        except CalibrationError as e:
-            raise _calibration_error(e) from None
-        _apply(session, calibration)
+        calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
+                                              ground=True, background=False, **params)
+        session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
 
     @router.post("/sensors/{sensor}/calibration/background", tags=["calibration"],
@@ -436,11 +442,8 @@ def _api(server: Server) -> APIRouter:
     async def capture_background(sensor: str = SensorName,
                                  request: BackgroundRequest = Body(default_factory=_defaults(BackgroundRequest))):
         session = get_session(sensor)
-        try:
-            job = session.start_capture(request.frames, ground=request.ground, background=True,
-                                        params={"kind": request.kind})
-        except (SessionBusy, InvalidTransition) as e:
-            raise HTTPException(409, str(e)) from None
+        job = session.start_capture(request.frames, ground=request.ground, background=True,
+                                    params={"kind": request.kind})
         if request.wait:
             deadline = time.monotonic() + request.timeout_s
             while not job.done.is_set() and time.monotonic() < deadline:
@@ -473,12 +476,6 @@ def _busy_guard(session: Session) -> None:
     if job is not None and job.status in ("capturing", "fitting"):
         raise HTTPException(409, f"sensor {session.sensor!r}: a calibration capture ({job.id}) is running")
 
-
-def _apply(session: Session, calibration: Any) -> None:
-    try:
-        session.set_calibration(calibration)
-    except (SessionBusy, InvalidTransition) as e:
-        raise HTTPException(409, str(e)) from None
 
 
 def _websockets(app: FastAPI, server: Server) -> None:

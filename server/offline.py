@@ -1,25 +1,25 @@
-"""Offline commands that run the live pipeline: `movin infer`, `movin evaluate`, `movin bench`.
+"""`movin infer`: the live tracker offline, on a session file or a recording; writes BVH.
 
-They sit in the command layer (server) because they tie everything together: the simulator
-(evaluate, bench), the calibration, the model and the same `server.pipeline.Pipeline` that the
-live server runs, frame by frame and causally, so offline results are the live results.
+It runs the same `tracker.LiveTracker` as a live session (segmentation, model, smoothing, IK and the
+rule for losing and finding the person), frame by frame and causally, so its poses are the live
+poses (tests/test_infer_live.py holds them to a live session's, frame for frame). It sits in the
+server package because it reads the server's recordings (`server.recorder`); `movin evaluate` and
+`movin bench` are in `evaluation`.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import os
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
+from model.pose import PoseFrame, local_translations, stack_poses
+from sim.session_file import SessionFile
+from tracker import LOST_AFTER, FrameResult, LiveTracker, build_tracker
 
 # ---- inputs ---------------------------------------------------------------------------------
 
@@ -31,7 +31,7 @@ class FrameSource:
     frames: list[np.ndarray]
     timestamps: np.ndarray
     empty_frames: int  # leading frames of the empty room (0 for recordings)
-    session: dict | None  # the session file's arrays, when it is one
+    session: SessionFile | None  # the session file, when it is one
     calibration: object | None = None  # the recording's own calibration, when it holds one
 
 
@@ -46,14 +46,8 @@ def load_source(path: str | Path) -> FrameSource:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such session or recording")
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as d:
-            session = {k: d[k] for k in d.files}
-        for key in ("points", "frame_offsets", "timestamps", "empty_frames"):
-            if key not in session:
-                raise ValueError(f"{path}: not a session file (no {key!r})")
-        off = session["frame_offsets"]
-        frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-        return FrameSource(frames, session["timestamps"], int(session["empty_frames"]), session)
+        session = SessionFile.load(path)
+        return FrameSource(session.frames(), session.timestamps, session.empty_frames, session)
     if path.suffix == ".mcap":
         from server.recorder import iter_recording_frames, read_recording
 
@@ -99,7 +93,6 @@ def load_sensor_source(spec: str) -> FrameSource:
 
 def source_calibration(src: FrameSource, calibration_path: str | Path | None):
     from calibration.store import Calibration
-    from model.sensor import SensorSpec
 
     if calibration_path:
         return Calibration.load(calibration_path)
@@ -111,46 +104,29 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         from calibration.spherical import calibrate_for_profile
         from sim.profiles import session_profile
 
-        return calibrate_for_profile(src.frames[: src.empty_frames], session_profile(src.session))
-    has_spec = src.session is not None and "sensor" in src.session
-    spec = SensorSpec.from_json(str(src.session["sensor"])) if has_spec else None
+        return calibrate_for_profile(src.frames[: src.empty_frames], session_profile(src.session.arrays))
+    spec = src.session.sensor if src.session is not None else None
     from calibration.store import calibrate_empty_room
 
     return calibrate_empty_room(src.frames[: src.empty_frames], spec)
 
 
-# ---- the pipeline, frame by frame --------------------------------------------------------
+# ---- the tracker, frame by frame ------------------------------------------------------------
 
 
-def run_pipeline(frames, calibration, estimator, ik=None, start: int = 0, smoother=None, rate_hz: float = 0.0,
-                 timestamps=None):
-    """[(frame index, PoseFrame | None, latency_ms)] for frames[start:], causally.
+def infer(src: FrameSource, calibration, tracker: LiveTracker) -> list[FrameResult]:
+    """The tracker's result for every frame after the empty room, causally, as live."""
+    tracker.set_calibration(calibration)
+    start = src.empty_frames
+    return list(tracker.run(src.frames[start:], src.timestamps[start:]))
 
-    ``rate_hz`` > 0 paces the frames as a sensor does (frame k starts at k / rate_hz, the machine
-    idle in between); 0 runs them back to back. ``timestamps`` (seconds, one per frame): the
-    sensor's, for the model's history (None: counted at 20 Hz).
+
+def poses_to_motion(poses: list[PoseFrame | None], fps: float = 20.0):
+    """Poses from the first frame with a person on; gaps hold the last pose. -> model.bvh.Motion
+
+    ``joint_Root`` stays at the origin and ``Hips`` carries the world position (``model.pose``'s
+    "origin" form, as the Bandai files hold it); one skeleton, the median of the predicted bones.
     """
-    from server.pipeline import Pipeline
-
-    pipe = Pipeline(estimator, ik, smoother=smoother)
-    pipe.set_calibration(calibration)
-    out = []
-    t_start = time.perf_counter()
-    for k, i in enumerate(range(start, len(frames))):
-        if rate_hz > 0:
-            wait = t_start + k / rate_hz - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-        t0 = time.perf_counter()
-        res = pipe.process(frames[i], timestamp=None if timestamps is None else float(timestamps[i]))
-        lat = dict(res.latency_ms)
-        lat["total"] = (time.perf_counter() - t0) * 1e3
-        out.append((i, res.pose, lat))
-    return out
-
-
-def poses_to_motion(poses: list, fps: float = 20.0):
-    """Poses from the first frame with a person on; gaps hold the last pose. -> model.bvh.Motion"""
     from model.bvh import Motion
     from model.skeleton import bandai_skeleton
 
@@ -161,18 +137,16 @@ def poses_to_motion(poses: list, fps: float = 20.0):
     for p in poses[first:]:
         last = p if p is not None else last
         kept.append(last)
-    offsets = np.median(np.stack([p.offsets for p in kept]), axis=0)
+    arrays = stack_poses(kept)
+    offsets = np.median(arrays["offsets"], axis=0)
     sk = bandai_skeleton().with_offsets(offsets)
-    l_rot = np.stack([p.rotations for p in kept])
-    l_trans = np.broadcast_to(offsets, l_rot.shape[:2] + (3,)).copy()
-    l_trans[:, 0] = 0.0
-    l_trans[:, 1] = np.stack([p.root_position for p in kept])
-    return Motion(sk, l_rot, l_trans, 1.0 / fps), first
+    l_trans = local_translations(arrays["root_position"], arrays["rotations"], offsets, root="origin")
+    return Motion(sk, arrays["rotations"], l_trans, 1.0 / fps), first
 
 
 def cmd_infer(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(
-        prog="movin infer", description="Run the live pipeline on a session or recording; write BVH."
+        prog="movin infer", description="Run the live tracker on a session, recording or source; write BVH."
     )
     ap.add_argument("input", help="session .npz (movin simulate), recording .mcap or a SOURCE such as ros:BAG "
                     "(docs/sensors.md)")
@@ -185,12 +159,12 @@ def cmd_infer(argv: list[str]) -> int:
     ap.add_argument("--no-ik", action="store_true", help="skip the foot-contact IK")
     ap.add_argument("--no-smoothing", action="store_true", help="skip the One Euro pose filter")
     ap.add_argument("--z", choices=("mean", "sample"), default="mean")
+    ap.add_argument("--lost-after", type=int, default=LOST_AFTER,
+                    help="frames without a person before it counts as lost, as the server's lost_after")
     ap.add_argument("--json", help="also write the per-frame poses as JSON here")
     args = ap.parse_args(argv)
     from model.bvh import write_bvh
-    from model.ik import FootContactIK
     from model.runtime import PoseEstimator
-    from model.smoothing import PoseSmoother
 
     src = load_source(args.input)
     if args.empty_frames is not None:
@@ -199,294 +173,20 @@ def cmd_infer(argv: list[str]) -> int:
         src.empty_frames = args.empty_frames
     calibration = source_calibration(src, args.calibration)
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
-    ik = None if args.no_ik else FootContactIK(est.skeleton)
-    smoother = None if args.no_smoothing else PoseSmoother(est.skeleton)
-    results = run_pipeline(src.frames, calibration, est, ik, start=src.empty_frames, smoother=smoother,
-                           timestamps=src.timestamps)
+    tracker = build_tracker(est, ik=not args.no_ik, smoothing=not args.no_smoothing, lost_after=args.lost_after)
+    results = infer(src, calibration, tracker)
     steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
     fps = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else 20.0  # the sensor's rate
-    motion, first = poses_to_motion([p for _, p, _ in results], fps=fps)
+    motion, first = poses_to_motion([r.pose for r in results], fps=fps)
     write_bvh(args.out, motion)
     if args.json:
         Path(args.json).write_text(json.dumps([
-            None if p is None else {"frame": i, "timestamp": float(src.timestamps[i]),
-                                    "root_position": p.root_position.tolist(), "rotations": p.rotations.tolist(),
-                                    "contacts": p.contacts.tolist()}
-            for i, p, _ in results
+            None if r.pose is None else {
+                "frame": src.empty_frames + k, "timestamp": r.timestamp, "state": r.state,
+                "root_position": r.pose.root_position.tolist(), "rotations": r.pose.rotations.tolist(),
+                "offsets": r.pose.offsets.tolist(), "contacts": r.pose.contacts.tolist(),
+                "positions": r.pose.positions.tolist()}
+            for k, r in enumerate(results)
         ]))
     print(f"infer: {motion.n_frames} frames from input frame {src.empty_frames + first} -> {args.out}")
-    return 0
-
-
-# ---- bench ------------------------------------------------------------------------------
-
-
-PERCENTILES = (("p50", 50), ("p90", 90), ("p99", 99))
-
-
-def cmd_bench(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="movin bench", description="Per-stage latency percentiles at batch 1, one core.")
-    ap.add_argument("--checkpoint")
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--distance", type=float, default=3.0)
-    ap.add_argument("--rate", type=float, default=None,
-                    help="also time the frames paced at this rate, as a sensor sends them (0: back to back only; "
-                         "default: the sensor's, 20 Hz for mlx)")
-    ap.add_argument("--json", help="write the JSON here too")
-    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
-                    help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
-    args = ap.parse_args(argv)
-    from sim.profiles import get_profile
-
-    profile = get_profile(args.sensor)
-    if args.rate is None:
-        args.rate = profile.rate_hz
-    import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
-
-    torch.set_num_threads(1)
-    from calibration.store import calibrate_empty_room
-    from model.bvh import read_bvh
-    from model.ik import FootContactIK
-    from model.runtime import PoseEstimator
-    from model.smoothing import PoseSmoother, SmoothingConfig
-    from sim.assets import demo_clip_path
-    from sim.session import simulate_session
-
-    motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
-    session = simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance,
-                               profile=profile)
-    off = session["frame_offsets"]
-    frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-    if profile.name == "mlx":
-        calibration = calibrate_empty_room(frames[:10])
-    else:
-        from calibration.spherical import calibrate_for_profile
-
-        calibration = calibrate_for_profile(frames[:10], profile)
-    est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
-    ik = FootContactIK(est.skeleton)
-    clip = frames[10:]
-    reps = [clip[i % len(clip)] for i in range(args.frames + 20)]
-    stamps = np.arange(len(reps)) / profile.rate_hz  # the sensor's clock, for the model's history
-    name = {"segment": "calibration_apply", "model": "model", "smooth": "smoothing", "ik": "ik", "total": "whole_frame"}
-
-    def timed(rate_hz: float) -> tuple[int, int, dict]:
-        smoother = PoseSmoother(est.skeleton, SmoothingConfig(rate_hz=profile.rate_hz))
-        results = run_pipeline(reps, calibration, est, ik, smoother=smoother, rate_hz=rate_hz,
-                               timestamps=stamps)[20:]  # skip warm-up
-        stages: dict[str, list[float]] = {}
-        for _, pose, lat in results:
-            if pose is None:
-                continue
-            for k, v in lat.items():
-                stages.setdefault(k, []).append(v)
-        return len(results), len(stages.get("total", [])), {
-            name.get(k, k): {p: round(float(np.percentile(v, q)), 3) for p, q in PERCENTILES}
-            | {"mean": round(float(np.mean(v)), 3)}
-            for k, v in stages.items()
-        }
-
-    n, n_person, stages = timed(0.0)
-    report = {
-        "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-                    "model_backend": est.backend},
-        "frames": n,
-        "frames_with_person": n_person,
-        "sensor": profile.name,
-        "returns_per_frame": round(float(np.mean([len(f) for f in clip])), 1),
-        "stages_ms": stages,
-    }
-    if args.rate > 0:
-        print(f"bench: {n} frames back to back done; now {args.frames + 20} paced at {args.rate:g} Hz "
-              f"({(args.frames + 20) / args.rate:.0f} s)", file=sys.stderr)
-        _, _, paced = timed(args.rate)
-        report["paced"] = {"rate_hz": args.rate, "stages_ms": paced}
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text)
-    return 0
-
-
-# ---- evaluate ---------------------------------------------------------------------------
-
-
-def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> list[Path]:
-    from evaluation.dataset import find_clips
-    from model.splits import evaluation_clips
-
-    return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
-
-
-def _estimate_live(pipe, segs: list, timestamps=None) -> list:
-    """Poses of the segmented frames as a live session makes them: coasting through a short
-    dropout of the person, lost and reset at `Settings.lost_after` misses (`server.pipeline.Dropout`,
-    the session's own rule)."""
-    from server.pipeline import Dropout
-    from server.settings import Settings
-
-    dropout, tracking, poses = Dropout(Settings().lost_after), True, []
-    for k, seg in enumerate(segs):
-        poses.append(pipe.estimate(seg, coast=tracking, timestamp=None if timestamps is None else timestamps[k]))
-        if dropout.update(seg.found, tracking=tracking):
-            tracking = False
-            pipe.reset()
-        elif seg.found:
-            tracking = True
-    return poses
-
-
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
-                  profile=None) -> dict:
-    """Simulate one clip, run every estimator through the pipeline -> {row: (pred, gt)}.
-
-    body: the performer ("original": the clip's own; "random": drawn from the seed). profile: the
-    simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it,
-    and `max_frames` counts 20 Hz frames (the same seconds at any rate)."""
-    from calibration.segment import Segmenter
-    from calibration.store import calibrate_empty_room
-    from model.bvh import read_bvh
-    from model.ik import FootContactIK
-    from model.kinematics import forward_kinematics
-    from model.rotations import quat_from_matrix, quat_mul
-    from model.skeleton import bandai_skeleton
-    from model.smoothing import PoseSmoother
-    from server.pipeline import Pipeline
-    from sim.profiles import get_profile
-    from sim.session import simulate_session
-
-    profile = get_profile(profile)
-    motion = read_bvh(clip, fps=profile.rate_hz)
-    if max_frames:
-        motion = motion.slice(0, int(round(max_frames * profile.rate_hz / 20.0)))
-    session = simulate_session(motion, seed=seed, empty_frames=10, body=body, profile=profile)
-    off = session["frame_offsets"]
-    frames = [session["points"][off[i] : off[i + 1]] for i in range(len(off) - 1)]
-    n_empty = int(session["empty_frames"])
-    if profile.name == "mlx":
-        calibration = calibrate_empty_room(frames[:n_empty])
-    else:
-        from calibration.spherical import calibrate_for_profile
-
-        calibration = calibrate_for_profile(frames[:n_empty], profile)
-    stamps = session["timestamps"][n_empty:]
-    T_clip_cal = session["T_world_sensor"] @ np.linalg.inv(calibration.T_world_sensor)
-    R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
-    q_R = quat_from_matrix(R)
-    gt = {
-        "positions": session["gt_joint_positions"][n_empty:],
-        "rotations": session["gt_rotations"][n_empty:],
-        "root": session["gt_root_positions"][n_empty:],
-        "contacts": session["gt_contacts"][n_empty:],
-    }
-    out = {}
-    sk = bandai_skeleton()
-    # Segmentation does not depend on the estimator: run it once and give every row the same
-    # segmented frames, through the live Pipeline's estimate stage (model, smoothing, IK).
-    segmenter = Segmenter(calibration)
-    segs = [segmenter.apply(f) for f in frames[n_empty:]]
-    for row, (est, use_ik, *smoothing) in estimators.items():
-        ik = FootContactIK(sk) if use_ik else None
-        smoother = None
-        if smoothing and smoothing[0] is not None:
-            smoother = PoseSmoother(sk, dataclasses.replace(smoothing[0], rate_hz=profile.rate_hz))
-        pipe = Pipeline(est, ik, smoother=smoother)  # a new pipeline resets the estimator first
-        poses = _estimate_live(pipe, segs, stamps)
-        F = len(poses)
-        pos = np.full((F, sk.n_joints, 3), np.nan)
-        rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
-        root = np.full((F, 3), np.nan)
-        contacts = np.zeros((F, 2))
-        last = None
-        for k, p in enumerate(poses):
-            last = p if p is not None else last
-            if last is None:
-                continue
-            rots = last.rotations.copy()
-            rots[1] = quat_mul(q_R, rots[1])  # calibrated world -> clip world
-            root_w = R @ last.root_position + t
-            l_trans = last.offsets.copy()
-            l_trans[0] = 0.0
-            l_trans[1] = root_w
-            pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
-            rot[k], root[k], contacts[k] = rots, root_w, last.contacts
-        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts}
-    return {"pred": out, "gt": gt}
-
-
-def cmd_evaluate(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
-    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: --split's side of the shared data)")
-    ap.add_argument("--split", choices=("clip", "style", "content"), default="clip",
-                    help="held-out clips, whole held-out styles, or whole held-out kinds of motion (model.splits)")
-    ap.add_argument("--side", choices=("val", "test"), default="test",
-                    help="choose checkpoints and settings on val; report test once")
-    ap.add_argument("--body", choices=("auto", "original", "random"), default="auto",
-                    help="performer's body: auto is the clip's own for --split clip, random bodies otherwise")
-    ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
-    ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
-    ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
-                    help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
-    ap.add_argument("--no-baseline", action="store_true")
-    ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
-    ap.add_argument("--max-clips", type=int, default=0)
-    ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
-    ap.add_argument("--seed", type=int, default=2024)
-    ap.add_argument("--json", help="write the metrics as JSON here")
-    ap.add_argument("--plot", help="per-joint error plot (PNG)")
-    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
-                    help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
-    args = ap.parse_args(argv)
-    from sim.profiles import get_profile
-
-    profile = get_profile(args.sensor)
-    from model.metrics import MetricAccumulator, format_table, plot_per_joint
-    from model.runtime import PoseEstimator
-
-    clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
-    body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
-    if args.max_clips:
-        clips = clips[: args.max_clips]
-    if not clips:
-        print("evaluate: no clips", file=sys.stderr)
-        return 2
-    from model.smoothing import SmoothingConfig
-
-    smooth = None if args.no_smoothing else SmoothingConfig()
-    main = PoseEstimator.from_checkpoint(args.checkpoint)
-    estimators = {"MOVIN (ours)": (main, True, smooth), "MOVIN (ours), no IK": (main, False, smooth)}
-    if smooth is not None:
-        estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
-    for item in args.ablation:
-        name, _, ck = item.partition("=")
-        estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
-    if not args.no_baseline:
-        from model.baseline import PointFitBaseline
-
-        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth)
-    from tqdm import tqdm
-
-    accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
-    missing = dict.fromkeys(estimators, 0)
-    total = 0
-    for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
-        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body,
-                            profile=profile)
-        total += len(res["gt"]["root"])
-        for row, pred in res["pred"].items():
-            # Frames before the first detection have no pose: they are counted, not scored.
-            valid = np.isfinite(pred["root"]).all(axis=1)
-            missing[row] += int((~valid).sum())
-            accs[row].add(pred, {**res["gt"], "valid": valid})
-    rows = {row: acc.result() | {"frames_without_pose": missing[row], "frames_total": total}
-            for row, acc in accs.items()}
-    print(format_table(rows))
-    for row in rows:
-        print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
-    if args.json:
-        doc = {"split": None if args.bvh else args.split, "side": None if args.bvh else args.side, "body": body,
-               "sensor": profile.name, "clips": [c.name for c in clips], "rows": rows}
-        Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
-    if args.plot:
-        plot_per_joint(rows, args.plot)
     return 0

@@ -23,8 +23,8 @@ Point feed: one binary WebSocket message per processed frame, little-endian (``e
 | next 4-aligned | 4 + 12 J | u32 J, J x 3 f32 | the pose's world joint positions, the server's FK (flag bit 3) |
 
 An uncalibrated sensor's matrix is ``calibration.store.default_transform()`` (level, at the origin),
-so the raw cloud still shows upright. The joints let the page check its own forward kinematics of
-the pose stream against the server's (docs/viewer.md). Query parameters: ``max_points`` (default 20000; beyond it
+so the raw cloud still shows upright. The joints are what the page draws the skeleton from (it
+runs no kinematics of its own, docs/viewer.md). Query parameters: ``max_points`` (default 20000; beyond it
 the background is thinned evenly, person points are always kept) and ``every`` (send every k-th
 frame, default 1). Text messages on the same socket are JSON: ``{"type": "hello", ...}`` first,
 ``{"type": "error", "message": ...}`` on a bad request. A slow page drops frames (two queued at
@@ -163,26 +163,21 @@ def _int_param(websocket: WebSocket, name: str, default: int, lo: int, hi: int) 
 
 
 class _SensorPose:
-    """T_world_sensor of a sensor, read from its session's calibration (cheap: a dict lookup)."""
+    """T_world_sensor of each frame: that of the calibration the frame was processed with
+    (``FrameResult.calibration``, set by the tracker), converted once per calibration."""
 
-    def __init__(self, server: Any, sensor: str) -> None:
-        self.server, self.sensor = server, sensor
+    def __init__(self) -> None:
         self._calibration: Any = None
         self._T: np.ndarray | None = None
 
     def get(self, result: FrameResult) -> np.ndarray | None:
-        if result.w_points is None:
+        calibration = result.calibration
+        if result.w_points is None or calibration is None:
             return None
-        session = None if self.server is None else self.server.session(self.sensor)
-        calibration = None if session is None else session.calibration
-        if calibration is not None:
-            if calibration is not self._calibration:
-                self._calibration = calibration
-                self._T = np.asarray(calibration.T_world_sensor, dtype=np.float64)
-            return self._T
-        from server.recorder import sensor_transform  # no session object (tests): from the points
-
-        return sensor_transform(result.s_points, result.w_points)
+        if calibration is not self._calibration:
+            self._calibration = calibration
+            self._T = np.asarray(calibration.T_world_sensor, dtype=np.float64)
+        return self._T
 
 
 async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) -> None:
@@ -204,7 +199,7 @@ async def points_feed(websocket: WebSocket, hub: Any, server: Any, sensor: str) 
     handle = hub.subscribe(sensor, queue)
     if server is not None:
         server.client_opened(sensor, "points")
-    pose = _SensorPose(server, sensor)
+    pose = _SensorPose()
     timeout = (server.settings if server is not None else Settings).client_timeout_s
     await websocket.send_text(json.dumps({"type": "hello", "sensor": sensor, "format": "MOVC", "version": 1,
                                           "max_points": max_points, "every": every}))

@@ -1,0 +1,181 @@
+"""`movin evaluate`: simulate the test clips, run the live tracker on them, score the paper's metrics.
+
+Each clip is simulated once (`sim.session.simulate_session`), calibrated from its empty-room frames
+and segmented once; every row (the model with and without IK and smoothing, ablations, the
+non-learned baseline) then runs the segmented frames through its own `tracker.LiveTracker`, with the
+live session's rule for losing and finding the person (`LiveTracker.track`), so the scores are
+those of the poses a live session makes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> list[Path]:
+    from evaluation.dataset import find_clips
+    from model.splits import evaluation_clips
+
+    return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
+
+
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
+                  profile=None) -> dict:
+    """Simulate one clip, run every estimator through the live tracker -> {"pred": {row: arrays}, "gt": arrays}.
+
+    ``estimators``: {row: (estimator, use_ik, smoothing config or None)}. body: the performer
+    ("original": the clip's own; "random": drawn from the seed). profile: the simulated sensor
+    (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it, and `max_frames`
+    counts 20 Hz frames (the same seconds at any rate).
+    """
+    from calibration.segment import Segmenter
+    from calibration.store import calibrate_empty_room
+    from model.bvh import read_bvh
+    from model.kinematics import forward_kinematics
+    from model.pose import local_translations
+    from model.rotations import quat_from_matrix, quat_mul
+    from model.skeleton import bandai_skeleton
+    from sim.profiles import get_profile
+    from sim.session import simulate_session
+    from sim.session_file import SessionFile
+    from tracker import build_tracker
+
+    profile = get_profile(profile)
+    motion = read_bvh(clip, fps=profile.rate_hz)
+    if max_frames:
+        motion = motion.slice(0, int(round(max_frames * profile.rate_hz / 20.0)))
+    session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body=body, profile=profile))
+    frames = session.frames()
+    n_empty = session.empty_frames
+    if profile.name == "mlx":
+        calibration = calibrate_empty_room(frames[:n_empty])
+    else:
+        from calibration.spherical import calibrate_for_profile
+
+        calibration = calibrate_for_profile(frames[:n_empty], profile)
+    stamps = session.timestamps[n_empty:]  # the sensor's clock, for the model's history
+    T_clip_cal = session.T_world_sensor @ np.linalg.inv(calibration.T_world_sensor)
+    R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
+    q_R = quat_from_matrix(R)
+    gt = {
+        "positions": session["gt_joint_positions"][n_empty:],
+        "rotations": session["gt_rotations"][n_empty:],
+        "root": session["gt_root_positions"][n_empty:],
+        "contacts": session["gt_contacts"][n_empty:],
+    }
+    out = {}
+    sk = bandai_skeleton()
+    # Segmentation does not depend on the estimator: run it once and give every row the same
+    # segmented frames, through its own tracker's stages after segmentation (model, smoothing, IK).
+    segmenter = Segmenter(calibration)
+    segs = [segmenter.apply(f) for f in frames[n_empty:]]
+    for row, (est, use_ik, *smoothing) in estimators.items():
+        config = smoothing[0] if smoothing else None
+        config = None if config is None else dataclasses.replace(config, rate_hz=profile.rate_hz)
+        tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False)
+        # a new tracker resets the estimator first
+        poses = [tracker.track(seg, timestamp=float(t)) for seg, t in zip(segs, stamps, strict=True)]
+        F = len(poses)
+        pos = np.full((F, sk.n_joints, 3), np.nan)
+        rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
+        root = np.full((F, 3), np.nan)
+        contacts = np.zeros((F, 2))
+        last = None
+        for k, p in enumerate(poses):
+            last = p if p is not None else last
+            if last is None:
+                continue
+            rots = last.rotations.copy()
+            rots[1] = quat_mul(q_R, rots[1])  # calibrated world -> clip world
+            root_w = R @ last.root_position + t
+            l_trans = local_translations(root_w, rots, last.offsets, root="origin")
+            pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
+            rot[k], root[k], contacts[k] = rots, root_w, last.contacts
+        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts}
+    return {"pred": out, "gt": gt}
+
+
+def cmd_evaluate(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
+    ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: --split's side of the shared data)")
+    ap.add_argument("--split", choices=("clip", "style", "content"), default="clip",
+                    help="held-out clips, whole held-out styles, or whole held-out kinds of motion (model.splits)")
+    ap.add_argument("--side", choices=("val", "test"), default="test",
+                    help="choose checkpoints and settings on val; report test once")
+    ap.add_argument("--body", choices=("auto", "original", "random"), default="auto",
+                    help="performer's body: auto is the clip's own for --split clip, random bodies otherwise")
+    ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
+    ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
+    ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
+                    help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
+    ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
+    ap.add_argument("--max-clips", type=int, default=0)
+    ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
+    ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--json", help="write the metrics as JSON here")
+    ap.add_argument("--plot", help="per-joint error plot (PNG)")
+    ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                    help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
+    args = ap.parse_args(argv)
+    from sim.profiles import get_profile
+
+    profile = get_profile(args.sensor)
+    from model.metrics import MetricAccumulator, format_table, plot_per_joint
+    from model.runtime import PoseEstimator
+
+    clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
+    body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
+    if args.max_clips:
+        clips = clips[: args.max_clips]
+    if not clips:
+        print("evaluate: no clips", file=sys.stderr)
+        return 2
+    from model.smoothing import SmoothingConfig
+
+    smooth = None if args.no_smoothing else SmoothingConfig()
+    main = PoseEstimator.from_checkpoint(args.checkpoint)
+    estimators = {"MOVIN (ours)": (main, True, smooth), "MOVIN (ours), no IK": (main, False, smooth)}
+    if smooth is not None:
+        estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
+    for item in args.ablation:
+        name, _, ck = item.partition("=")
+        estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
+    if not args.no_baseline:
+        from model.baseline import PointFitBaseline
+
+        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth)
+    from tqdm import tqdm
+
+    accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
+    missing = dict.fromkeys(estimators, 0)
+    total = 0
+    for ci, clip in enumerate(tqdm(clips, desc="evaluate", unit="clip")):
+        res = evaluate_clip(clip, estimators, seed=args.seed + ci, max_frames=args.max_frames, body=body,
+                            profile=profile)
+        total += len(res["gt"]["root"])
+        for row, pred in res["pred"].items():
+            # Frames before the first detection have no pose: they are counted, not scored.
+            valid = np.isfinite(pred["root"]).all(axis=1)
+            missing[row] += int((~valid).sum())
+            accs[row].add(pred, {**res["gt"], "valid": valid})
+    rows = {row: acc.result() | {"frames_without_pose": missing[row], "frames_total": total}
+            for row, acc in accs.items()}
+    print(format_table(rows))
+    for row in rows:
+        print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
+    if args.json:
+        doc = {"split": None if args.bvh else args.split, "side": None if args.bvh else args.side, "body": body,
+               "sensor": profile.name, "clips": [c.name for c in clips], "rows": rows}
+        Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
+    if args.plot:
+        plot_per_joint(rows, args.plot)
+    return 0
