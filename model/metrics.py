@@ -21,6 +21,10 @@ Definitions (docs/evaluation.md says the same at more length). F frames, J joint
     pelvis_rot_deg     basis-angle error of the pelvis' global rotation, degrees         (MPRE)
     pelvis_lin_vel_cm, pelvis_ang_vel_deg   the velocity errors of the global pelvis     (MPLVE, MPAVE)
     contact_acc_pct    % of (frame, foot) where (pred prob > 0.5) == (label > 0.5)       (Cont.)
+    bone_length_pct    mean over frames and bones (every joint but the root and the pelvis) of
+                       | |o_pred| - |o_gt| | / |o_gt| * 100, o the bone offsets of each side's
+                       body (when both give `offsets`): how well the streamed skeleton fits the
+                       performer
     foot_slide_cm      mean horizontal (x, z) displacement of the predicted `Foot_L/R` joint between
                        frames t-1 and t, over the (t, foot) where the ground-truth label says planted
                        at both t-1 and t, cm per frame; `foot_slide_gt_cm` the same on the ground
@@ -79,6 +83,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("pelvis_ang_vel_deg", "MPAVE °", "{:.2f}"),
     ("contact_acc_pct", "Cont. %", "{:.2f}"),
     ("foot_slide_cm", "slide cm", "{:.3f}"),
+    ("bone_length_pct", "bone %", "{:.1f}"),
 )
 
 CM = 100.0
@@ -159,6 +164,11 @@ class MetricAccumulator:
         out["root"] = out["positions"][:, self.pelvis] if root is None else np.asarray(root, dtype=np.float64)
         if out["root"].shape != (F, 3):
             raise ValueError(f"{who}: root positions shape {out['root'].shape}, need ({F}, 3)")
+        if d.get("offsets") is not None:
+            off = np.asarray(d["offsets"], dtype=np.float64)
+            out["offsets"] = np.broadcast_to(off, (F, J, 3)) if off.shape == (J, 3) else off
+            if out["offsets"].shape != (F, J, 3):
+                raise ValueError(f"{who}: offsets shape {off.shape}, need ({J}, 3) or ({F}, {J}, 3)")
         if d.get("contacts") is not None:
             out["contacts"] = np.asarray(d["contacts"], dtype=np.float64)
             if out["contacts"].shape != (F, 2):
@@ -231,6 +241,12 @@ class MetricAccumulator:
             self._add("jitter", np.linalg.norm(third_difference(c_p), axis=-1)[:, js][v3] * jerk)
             self._add("jitter_gt", np.linalg.norm(third_difference(c_g), axis=-1)[:, js][v3] * jerk)
 
+        if "offsets" in p and "offsets" in g:
+            bones = np.array([j for j in range(self.skeleton.n_joints) if j not in (self.root, self.pelvis)])
+            l_p = np.linalg.norm(p["offsets"][:, bones], axis=-1)  # (F, B)
+            l_g = np.linalg.norm(g["offsets"][:, bones], axis=-1)
+            keep = l_g > 1e-3  # end effectors with a zero offset have no length to compare
+            self._add("bone_length_pct", (np.abs(l_p - l_g) / np.where(keep, l_g, 1.0) * 100.0)[valid][:, keep[0]])
         if "contacts" in p and "contacts" in g:
             hit = (p["contacts"] > self.threshold) == (g["contacts"] > self.threshold)  # (F, 2)
             self._add("contact_acc_pct", hit[valid] * 100.0)

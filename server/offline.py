@@ -294,6 +294,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         "rotations": session["gt_rotations"][n_empty:],
         "root": session["gt_root_positions"][n_empty:],
         "contacts": session["gt_contacts"][n_empty:],
+        "offsets": session["gt_offsets"],
     }
     out = {}
     sk = bandai_skeleton()
@@ -311,6 +312,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
         root = np.full((F, 3), np.nan)
         contacts = np.zeros((F, 2))
+        offsets = np.zeros((F, sk.n_joints, 3))
         last = None
         for k, p in enumerate(poses):
             last = p if p is not None else last
@@ -323,8 +325,8 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
             l_trans[0] = 0.0
             l_trans[1] = root_w
             pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
-            rot[k], root[k], contacts[k] = rots, root_w, last.contacts
-        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts}
+            rot[k], root[k], contacts[k], offsets[k] = rots, root_w, last.contacts, last.offsets
+        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets}
     return {"pred": out, "gt": gt}
 
 

@@ -287,3 +287,14 @@ def _l_trans(d):
     l_trans = np.broadcast_to(SK.offsets, (F, J, 3)).copy()
     l_trans[:, HIPS] = d["root_positions"]
     return l_trans
+
+
+def test_bone_length_error_of_the_streamed_skeleton():
+    gt = _motion()
+    pred = _copy(gt)
+    gt["offsets"] = SK.offsets
+    pred["offsets"] = SK.offsets * 1.1  # every bone 10 % long
+    m = compute_metrics(pred, gt)
+    assert m["bone_length_pct"] == pytest.approx(10.0)
+    del pred["offsets"]
+    assert "bone_length_pct" not in compute_metrics(pred, gt)
