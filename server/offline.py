@@ -345,7 +345,7 @@ def cmd_evaluate(argv: list[str]) -> int:
                     help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
-    ap.add_argument("--max-clips", type=int, default=0)
+    ap.add_argument("--max-clips", type=int, default=0, help="at most N clips, evenly spaced over the split's sorted list")
     ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--json", help="write the metrics as JSON here")
@@ -356,8 +356,8 @@ def cmd_evaluate(argv: list[str]) -> int:
 
     clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
     body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
-    if args.max_clips:
-        clips = clips[: args.max_clips]
+    if args.max_clips and len(clips) > args.max_clips:  # evenly spaced over the sorted list: every content and style
+        clips = [clips[i] for i in np.linspace(0, len(clips) - 1, args.max_clips).round().astype(int)]
     if not clips:
         print("evaluate: no clips", file=sys.stderr)
         return 2
