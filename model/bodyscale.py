@@ -1,0 +1,91 @@
+"""Body scale from the observed cloud: the network's skeleton and pelvis height sized to the person.
+
+Out of its training bodies the network keeps the actors' proportions: for a tall performer it
+streams a short skeleton with the pelvis too low, for a small one the reverse (validation, random
+bodies of 1.41-2.0 m: the pelvis height off by up to 20 cm, the bones by 12-13 %). The points
+say how tall the person is, so each frame compares the top of the person's cloud (the 98th
+percentile of the valid points' heights above the floor) with the top of the predicted body (the
+higher of the head joint + `HEAD_TOP` and the hands + `HAND_TOP`, in the same pose, so a bow or
+raised arms count on both sides). The scale is the running median of that ratio over the take
+(`window` frames; divided by `top_ratio`, the ratio measured on the actors' own bodies, where the
+true scale is 1), clamped to `limits`. The pose is scaled about the floor under the pelvis: bone
+offsets and the pelvis height times s, rotations and contacts untouched, so the feet stay on the
+floor and the avatar's proportions follow the person.
+
+Chosen on validation sides only (8 clips each, shipped weights, 200 frames): random bodies, style
+validation MJPE 11.95 -> 10.86 cm, pelvis 10.10 -> 7.89 cm, bones 11.9 -> 8.7 %; clip
+validation 13.06 -> 11.92 cm, pelvis 13.53 -> 8.23 cm; on the actors' own bodies it costs a
+little (8.07 -> 8.26 cm, pelvis 3.73 -> 4.46 cm), since there the network's size is already right
+and the cloud's top is a noisy ruler.
+
+See `model.kinematics` for frames and units (world y up, floor at y = 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+
+import numpy as np
+
+from model.pose import PoseFrame
+from model.skeleton import Skeleton
+
+HEAD_TOP = 0.16  # m from the Head joint to the top of the head a LiDAR sees
+HAND_TOP = 0.08  # m from the Hand joint to the fingertips
+
+
+class BodyScale:
+    """Causal per-frame body scaling (see the module docstring): ``apply(pose, sampled, valid)``."""
+
+    def __init__(self, skeleton: Skeleton, *, window: int = 400, min_points: int = 50, top_ratio: float = 0.97,
+                 limits: tuple[float, float] = (0.75, 1.35)) -> None:
+        if window < 1 or min_points < 1:
+            raise ValueError(f"BodyScale: window and min_points must be >= 1, got {window}, {min_points}")
+        if not (0.0 < limits[0] <= 1.0 <= limits[1]) or not np.isfinite(top_ratio) or top_ratio <= 0:
+            raise ValueError(f"BodyScale: limits must bracket 1 and top_ratio be positive, got {limits}, {top_ratio}")
+        self.skeleton = skeleton
+        self.head = skeleton.index("Head")
+        self.hands = (skeleton.index("Hand_L"), skeleton.index("Hand_R"))
+        self.min_points = int(min_points)
+        self.top_ratio = float(top_ratio)
+        self.limits = (float(limits[0]), float(limits[1]))
+        self._ratios: deque[float] = deque(maxlen=int(window))
+        self.scale = 1.0
+
+    def reset(self) -> None:
+        """A new person: forget the ratios seen."""
+        self._ratios.clear()
+        self.scale = 1.0
+
+    def observe(self, pose: PoseFrame, sampled: np.ndarray, valid: np.ndarray) -> float:
+        """Update the running scale with one frame's cloud (sampled (N, 3) world, valid (N,)); the scale."""
+        valid = np.asarray(valid, dtype=bool)
+        if int(valid.sum()) >= self.min_points:
+            top = float(np.percentile(np.asarray(sampled)[valid, 1], 98))
+            pos = pose.positions
+            pred_top = max(pos[self.head, 1] + HEAD_TOP, pos[self.hands[0], 1] + HAND_TOP,
+                           pos[self.hands[1], 1] + HAND_TOP)
+            if pred_top > 0.3 and np.isfinite(top):
+                self._ratios.append(top / pred_top / self.top_ratio)
+        if self._ratios:
+            self.scale = float(np.clip(np.median(self._ratios), *self.limits))
+        return self.scale
+
+    def apply(self, pose: PoseFrame, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
+        """The pose scaled by the running scale (observing this frame first); `pose` is untouched."""
+        s = self.observe(pose, sampled, valid)
+        if s == 1.0:
+            return pose
+        return scale_pose(pose, s)
+
+
+def scale_pose(pose: PoseFrame, s: float) -> PoseFrame:
+    """The pose of a body s times the size, on the same floor: offsets and pelvis height times s."""
+    root = np.array(pose.root_position, dtype=np.float64)
+    root_s = root.copy()
+    root_s[1] *= s
+    positions = np.array(pose.positions, dtype=np.float64)
+    scaled = root_s + s * (positions - root)  # (J, 3): every joint below the pelvis, rigidly
+    scaled[0] = positions[0]  # joint_Root keeps its place (the pose's root form decides it)
+    return dataclasses.replace(pose, root_position=root_s, offsets=np.asarray(pose.offsets) * s, positions=scaled)
