@@ -70,6 +70,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         "rotations": session["gt_rotations"][n_empty:],
         "root": session["gt_root_positions"][n_empty:],
         "contacts": session["gt_contacts"][n_empty:],
+        "offsets": session["gt_offsets"],
     }
     out = {}
     sk = bandai_skeleton()
@@ -77,10 +78,11 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     # segmented frames, through its own tracker's stages after segmentation (model, smoothing, IK).
     segmenter = Segmenter(calibration)
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
-    for row, (est, use_ik, *smoothing) in estimators.items():
-        config = smoothing[0] if smoothing else None
+    for row, (est, use_ik, *rest) in estimators.items():
+        config = rest[0] if rest else None
         config = None if config is None else dataclasses.replace(config, rate_hz=profile.rate_hz)
-        tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False)
+        scale = rest[1] if len(rest) > 1 else True
+        tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False, body_scale=scale)
         # a new tracker resets the estimator first
         poses = [tracker.track(seg, timestamp=float(t)) for seg, t in zip(segs, stamps, strict=True)]
         F = len(poses)
@@ -88,6 +90,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
         root = np.full((F, 3), np.nan)
         contacts = np.zeros((F, 2))
+        offsets = np.zeros((F, sk.n_joints, 3))
         last = None
         for k, p in enumerate(poses):
             last = p if p is not None else last
@@ -98,8 +101,8 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
             root_w = R @ last.root_position + t
             l_trans = local_translations(root_w, rots, last.offsets, root="origin")
             pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
-            rot[k], root[k], contacts[k] = rots, root_w, last.contacts
-        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts}
+            rot[k], root[k], contacts[k], offsets[k] = rots, root_w, last.contacts, last.offsets
+        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets}
     return {"pred": out, "gt": gt}
 
 
@@ -118,7 +121,7 @@ def cmd_evaluate(argv: list[str]) -> int:
                     help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
-    ap.add_argument("--max-clips", type=int, default=0)
+    ap.add_argument("--max-clips", type=int, default=0, help="at most N clips, evenly spaced over the split's list")
     ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--json", help="write the metrics as JSON here")
@@ -134,8 +137,8 @@ def cmd_evaluate(argv: list[str]) -> int:
 
     clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
     body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
-    if args.max_clips:
-        clips = clips[: args.max_clips]
+    if args.max_clips and len(clips) > args.max_clips:  # evenly spaced over the sorted list: every content and style
+        clips = [clips[i] for i in np.linspace(0, len(clips) - 1, args.max_clips).round().astype(int)]
     if not clips:
         print("evaluate: no clips", file=sys.stderr)
         return 2
@@ -146,13 +149,15 @@ def cmd_evaluate(argv: list[str]) -> int:
     estimators = {"MOVIN (ours)": (main, True, smooth), "MOVIN (ours), no IK": (main, False, smooth)}
     if smooth is not None:
         estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
+    estimators["MOVIN (ours), no body scale"] = (main, True, smooth, False)
     for item in args.ablation:
         name, _, ck = item.partition("=")
         estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
     if not args.no_baseline:
         from model.baseline import PointFitBaseline
 
-        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth)
+        # the baseline sizes its own skeleton from the cloud: no body scale on top
+        estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth, False)
     from tqdm import tqdm
 
     accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}

@@ -45,7 +45,7 @@ from server.protocol import PROTOCOL_VERSION, skeleton_message
 from server.recorder import RecordingError
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
-from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_smoother
+from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
 
 log = logging.getLogger(__name__)
 
@@ -133,8 +133,9 @@ class Server:
                 spare = self._spare.pop() if self._spare else None
             estimator, ik = spare if spare is not None else self._estimator_factory()
             smoother = make_smoother(estimator) if self.settings.smoothing else None
+            body_scale = make_body_scale(estimator) if self.settings.body_scale else None
             tracker = LiveTracker(estimator, ik=ik, smoother=smoother, segmenter_factory=self._segmenter_factory,
-                                  lost_after=self.settings.lost_after, sensor=sensor)
+                                  lost_after=self.settings.lost_after, sensor=sensor, body_scale=body_scale)
             session = Session(
                 sensor, hub=self.hub, metrics=self.metrics, tracker=tracker, calibrator=self.calibrator,
                 queue_size=self.settings.session_queue, recent_frames=self.settings.recent_frames,

@@ -36,6 +36,8 @@ def _common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", dest="log_level", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--no-smoothing", dest="smoothing", action="store_const", const=False,
                         help="stream the model's raw poses (no One Euro filter before the IK)")
+    parser.add_argument("--no-body-scale", dest="body_scale", action="store_const", const=False,
+                        help="keep the network's body size (do not size it to the person's cloud)")
 
 
 def serve_parser() -> argparse.ArgumentParser:

@@ -158,6 +158,7 @@ def cmd_infer(argv: list[str]) -> int:
     ap.add_argument("--checkpoint", help="model checkpoint (default: the shipped weights)")
     ap.add_argument("--no-ik", action="store_true", help="skip the foot-contact IK")
     ap.add_argument("--no-smoothing", action="store_true", help="skip the One Euro pose filter")
+    ap.add_argument("--no-body-scale", action="store_true", help="keep the network's body size (model.bodyscale)")
     ap.add_argument("--z", choices=("mean", "sample"), default="mean")
     ap.add_argument("--lost-after", type=int, default=LOST_AFTER,
                     help="frames without a person before it counts as lost, as the server's lost_after")
@@ -173,7 +174,8 @@ def cmd_infer(argv: list[str]) -> int:
         src.empty_frames = args.empty_frames
     calibration = source_calibration(src, args.calibration)
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
-    tracker = build_tracker(est, ik=not args.no_ik, smoothing=not args.no_smoothing, lost_after=args.lost_after)
+    tracker = build_tracker(est, ik=not args.no_ik, smoothing=not args.no_smoothing, lost_after=args.lost_after,
+                            body_scale=not args.no_body_scale)
     results = infer(src, calibration, tracker)
     steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
     fps = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else 20.0  # the sensor's rate

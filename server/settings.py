@@ -65,6 +65,7 @@ class Settings:
     lost_after: int = LOST_AFTER  # frames without a person before the tracker loses them (tracker.live)
     torch_threads: int = 1  # the server shares its cores with the ingest and fan-out
     smoothing: bool = True  # One Euro pose filter between the model and the IK (model.smoothing)
+    body_scale: bool = True  # size the network's body to the person's cloud (model.bodyscale)
     log_level: str = "info"
 
     def __post_init__(self) -> None:

@@ -5,8 +5,16 @@ Every command runs the same ``LiveTracker``: the server's sessions (``server.ses
 infer`` (``server.offline``), ``movin evaluate`` and ``movin bench`` (``evaluation``).
 """
 
-from tracker.live import LOST_AFTER, FrameResult, LiveTracker, build_tracker, load_estimator, make_smoother
+from tracker.live import (
+    LOST_AFTER,
+    FrameResult,
+    LiveTracker,
+    build_tracker,
+    load_estimator,
+    make_body_scale,
+    make_smoother,
+)
 from tracker.seams import Estimator, PoseFilter, Segmenter, SegmenterFactory
 
 __all__ = ["LOST_AFTER", "Estimator", "FrameResult", "LiveTracker", "PoseFilter", "Segmenter",
-           "SegmenterFactory", "build_tracker", "load_estimator", "make_smoother"]
+           "SegmenterFactory", "build_tracker", "load_estimator", "make_body_scale", "make_smoother"]

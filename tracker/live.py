@@ -42,6 +42,7 @@ from tracker.seams import Estimator, PoseFilter, Segmenter, SegmenterFactory
 if TYPE_CHECKING:
     from calibration.segment import Segmentation
     from calibration.store import Calibration
+    from model.bodyscale import BodyScale
 
 LOST_AFTER = 3  # frames without a person before the tracker loses them (Settings.lost_after)
 
@@ -75,7 +76,7 @@ class LiveTracker:
 
     def __init__(self, estimator: Estimator, *, ik: PoseFilter | None = None, smoother: PoseFilter | None = None,
                  segmenter_factory: SegmenterFactory | None = None, lost_after: int = LOST_AFTER,
-                 calibration: Calibration | None = None, sensor: str = "") -> None:
+                 calibration: Calibration | None = None, sensor: str = "", body_scale: BodyScale | None = None) -> None:
         if isinstance(lost_after, bool) or not isinstance(lost_after, int) or lost_after < 1:
             raise ValueError(f"LiveTracker: lost_after must be an integer >= 1, got {lost_after!r}")
         self.estimator = estimator
@@ -83,6 +84,7 @@ class LiveTracker:
         self._timed = "timestamp" in inspect.signature(estimator.step).parameters
         self.ik = ik
         self.smoother = smoother
+        self.body_scale = body_scale  # the network's body sized to the person's cloud (model.bodyscale)
         self.lost_after = lost_after
         self.sensor = sensor
         if segmenter_factory is None:
@@ -168,12 +170,14 @@ class LiveTracker:
         t1 = time.perf_counter()
         if self._history_reset:
             self._history_reset = False
-            for stage in (self.estimator, self.smoother, self.ik):
+            for stage in (self.estimator, self.body_scale, self.smoother, self.ik):
                 _reset(stage)
         if self._timed and timestamp is not None:  # the sensor's time (s): history at fixed times back
             pose = self.estimator.step(seg.sampled, seg.valid, timestamp=timestamp)
         else:
             pose = self.estimator.step(seg.sampled, seg.valid)
+        if self.body_scale is not None:
+            pose = self.body_scale.apply(pose, seg.sampled, seg.valid)
         self._seen = self._seen or bool(seg.found)
         t2 = time.perf_counter()
         latency["model"] = (t2 - t1) * 1e3
@@ -227,10 +231,11 @@ def load_estimator(checkpoint: str | None, **options: object) -> tuple[Estimator
 
 def build_tracker(estimator: Estimator, *, ik: bool | PoseFilter = True, smoothing: object = True,
                   lost_after: int = LOST_AFTER, calibration: Calibration | None = None,
-                  sensor: str = "") -> LiveTracker:
+                  sensor: str = "", body_scale: bool = True) -> LiveTracker:
     """A tracker with the usual stages: ``ik`` True builds the foot-contact IK for the estimator's
     skeleton (or pass one, or False); ``smoothing`` True / a ``SmoothingConfig`` builds the One Euro
-    filter (False / None: raw poses)."""
+    filter (False / None: raw poses); ``body_scale`` sizes the estimator's body to the cloud
+    (``model.bodyscale``; off for an estimator that sizes itself, such as the baseline)."""
     if ik is True:
         from model.ik import FootContactIK
 
@@ -240,4 +245,11 @@ def build_tracker(estimator: Estimator, *, ik: bool | PoseFilter = True, smoothi
     smoother = None if smoothing is False or smoothing is None else \
         make_smoother(estimator, None if smoothing is True else smoothing)
     return LiveTracker(estimator, ik=ik_stage, smoother=smoother, lost_after=lost_after,
-                       calibration=calibration, sensor=sensor)
+                       calibration=calibration, sensor=sensor,
+                       body_scale=make_body_scale(estimator) if body_scale else None)
+
+
+def make_body_scale(estimator: Estimator) -> BodyScale:
+    from model.bodyscale import BodyScale
+
+    return BodyScale(estimator.skeleton)
