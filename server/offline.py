@@ -178,7 +178,9 @@ def cmd_infer(argv: list[str]) -> int:
                             body_scale=not args.no_body_scale)
     results = infer(src, calibration, tracker)
     steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
-    fps = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else 20.0  # the sensor's rate
+    # the sensor's rate, to 0.01 Hz: a device clock's microsecond jitter (or epoch timestamps' float64
+    # rounding) must not change the BVH's frame time
+    fps = round(float(1.0 / np.median(steps)), 2) if len(steps) and np.median(steps) > 0 else 20.0
     motion, first = poses_to_motion([r.pose for r in results], fps=fps)
     write_bvh(args.out, motion)
     if args.json:
