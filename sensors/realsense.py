@@ -49,47 +49,71 @@ def depth_to_points(depth: np.ndarray, depth_scale: float, fx: float, fy: float,
 
 
 class RealSenseSource:
+    """A camera (through an ``rs.pipeline``) or a recording (its playback device read directly, not
+    in real time, into a deep frame queue, so no frame of the file is dropped however slow the
+    reader)."""
+
     def __init__(self, arg: str, name: str) -> None:
         self.name = name
         self.rs = rs = require("pyrealsense2", name, EXTRA)
         self.file = arg if arg.endswith(RECORDING_SUFFIXES) else None
         self.live = self.file is None
         self.stats = SourceStats()
-        config = rs.config()
+        self.pipeline = self._sensor = self._playback = None
         if self.file is not None:
             if not Path(self.file).is_file():
                 raise SourceError(f"{name}: no such recording {self.file!r}")
-            config.enable_device_from_file(self.file, repeat_playback=False)
-        elif arg:
-            config.enable_device(arg)
-        config.enable_stream(rs.stream.depth)
-        self.pipeline = rs.pipeline()
-        try:
-            profile = self.pipeline.start(config)
-        except RuntimeError as e:
-            what = f"recording {self.file!r}" if self.file else (f"camera {arg!r}" if arg else "a camera")
-            raise SourceError(f"{name}: cannot open {what}: {e}") from None
-        device = profile.get_device()
-        if self.file is not None:
-            device.as_playback().set_real_time(False)  # as fast as it is read; its timestamps pace it
+            try:
+                device = rs.context().load_device(self.file)
+                self._playback = device.as_playback()
+                self._playback.set_real_time(False)  # as fast as it is read; its timestamps pace it
+                self._sensor = device.first_depth_sensor()
+                stream = next(p for p in self._sensor.get_stream_profiles() if p.stream_type() == rs.stream.depth)
+                self._queue = rs.frame_queue(64, True)
+                self._sensor.open(stream)
+                self._sensor.start(self._queue)
+            except (RuntimeError, StopIteration) as e:
+                raise SourceError(f"{name}: cannot open recording {self.file!r}: {e or 'no depth stream'}") from None
+            stream = stream.as_video_stream_profile()
+        else:
+            config = rs.config()
+            if arg:
+                config.enable_device(arg)
+            config.enable_stream(rs.stream.depth)
+            self.pipeline = rs.pipeline()
+            try:
+                profile = self.pipeline.start(config)
+            except RuntimeError as e:
+                what = f"camera {arg!r}" if arg else "a camera"
+                raise SourceError(f"{name}: cannot open {what}: {e}") from None
+            device = profile.get_device()
+            stream = profile.get_stream(rs.stream.depth).as_video_stream_profile()
         self.depth_scale = float(device.first_depth_sensor().get_depth_scale())
-        stream = profile.get_stream(rs.stream.depth).as_video_stream_profile()
         self.intrinsics = stream.get_intrinsics()
         self.rate_hz = float(stream.fps() or 30)
         self.stride = stride_for(self.intrinsics.width, self.intrinsics.height)
         self._closed = False
 
+    def _next(self):
+        """The next depth frame, None while waiting (a camera), or False at the recording's end."""
+        if self.pipeline is not None:
+            ok, frames = self.pipeline.try_wait_for_frames(WAIT_MS)
+            return (frames.get_depth_frame() or "no depth") if ok else None
+        ok, frame = self._queue.try_wait_for_frame(WAIT_MS)
+        if ok:
+            return frame.as_depth_frame() if frame.is_depth_frame() else "no depth"
+        return False if self._playback.current_status() == self.rs.playback_status.stopped else None
+
     def frames(self) -> Iterator[SensorFrame]:
         i = self.intrinsics
         while not self._closed:
-            ok, frames = self.pipeline.try_wait_for_frames(WAIT_MS)
-            if not ok:
-                if self.file is not None:
-                    return  # the recording ended
+            depth = self._next()
+            if depth is False:
+                return  # the recording ended
+            if depth is None:
                 continue
             self.stats.packets += 1
-            depth = frames.get_depth_frame()
-            if not depth:
+            if isinstance(depth, str):
                 skip_malformed(self.stats, "a frameset without a depth frame")
                 continue
             try:
@@ -105,7 +129,11 @@ class RealSenseSource:
         if not self._closed:
             self._closed = True
             try:
-                self.pipeline.stop()
+                if self.pipeline is not None:
+                    self.pipeline.stop()
+                else:
+                    self._sensor.stop()
+                    self._sensor.close()
             except RuntimeError:
                 pass
 

@@ -125,7 +125,9 @@ def poses_to_motion(poses: list[PoseFrame | None], fps: float = 20.0):
     """Poses from the first frame with a person on; gaps hold the last pose. -> model.bvh.Motion
 
     ``joint_Root`` stays at the origin and ``Hips`` carries the world position (``model.pose``'s
-    "origin" form, as the Bandai files hold it); one skeleton, the median of the predicted bones.
+    "origin" form, as the Bandai files hold it); the rest skeleton is the median of the predicted
+    bones, and each frame keeps its own (they change while the body scale settles), so the BVH's
+    forward kinematics is the stream's.
     """
     from model.bvh import Motion
     from model.skeleton import bandai_skeleton
@@ -140,7 +142,7 @@ def poses_to_motion(poses: list[PoseFrame | None], fps: float = 20.0):
     arrays = stack_poses(kept)
     offsets = np.median(arrays["offsets"], axis=0)
     sk = bandai_skeleton().with_offsets(offsets)
-    l_trans = local_translations(arrays["root_position"], arrays["rotations"], offsets, root="origin")
+    l_trans = local_translations(arrays["root_position"], arrays["rotations"], arrays["offsets"], root="origin")
     return Motion(sk, arrays["rotations"], l_trans, 1.0 / fps), first
 
 

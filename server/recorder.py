@@ -540,9 +540,11 @@ def recording_motion(rec: Recording, *, fps: float = 20.0):
 
     Frame k is the pose at ``t0 + k / fps`` (t0 the first pose's timestamp), interpolated between
     the two recorded poses around it (slerp, lerp): dropped frames and moments without a person are
-    bridged, and a 20 Hz stream maps one pose to one frame. The skeleton keeps one set of bone
-    offsets, the median of the predicted ones; the root (on the floor under the pelvis, the wire
-    form of ``model.pose``) and the pelvis keep their per-frame translation.
+    bridged, and a 20 Hz stream maps one pose to one frame. The skeleton's rest offsets are the
+    median of the predicted ones; every frame keeps its own translations (the root on the floor
+    under the pelvis, the wire form of ``model.pose``; the pelvis; and the bones, which change while
+    the body scale settles, ``model.bodyscale``), so the BVH's forward kinematics is the stream's
+    (``write_bvh(positions="auto")`` gives a position channel to every joint whose bone moves).
     """
     from model.bvh import Motion
     from model.pose import local_translations, stack_poses
@@ -562,9 +564,7 @@ def recording_motion(rec: Recording, *, fps: float = 20.0):
     rot = quat_unroll(arrays["rotations"], axis=0)  # (P, J, 4)
     if rot.shape[1:] != (J, 4) or arrays["offsets"].shape[1:] != (J, 3):
         raise RecordingError(f"recording {str(rec.path)!r}: poses have {rot.shape[1:]} rotations for {J} joints")
-    # joint 0 and the pelvis move per frame; every other bone is the take's median (one skeleton)
     trans = local_translations(arrays["root_position"], rot, arrays["offsets"], root="floor")  # (P, J, 3)
-    trans[:, 2:] = np.median(arrays["offsets"], axis=0)[2:]
     bones = np.median(arrays["offsets"], axis=0)  # (J, 3)
 
     n = int(np.floor((t[-1] - t[0]) * fps + 1e-6)) + 1

@@ -604,10 +604,10 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
     assert info["poses"] >= 30 and rec.calibration is not None
     src = load_source(path)
     estimator, ik = factory()
-    from tracker import LiveTracker, make_smoother
+    from tracker import LiveTracker, make_body_scale, make_smoother
 
-    # as `movin infer` runs it: smoothing on, like the live server's default
-    tracker = LiveTracker(estimator, ik=ik, smoother=make_smoother(estimator))
+    # as `movin infer` runs it: smoothing and body scale on, like the live server's defaults
+    tracker = LiveTracker(estimator, ik=ik, smoother=make_smoother(estimator), body_scale=make_body_scale(estimator))
     offline = [r.pose for r in infer(src, source_calibration(src, None), tracker)]
     live = {p.seq: p for p in rec.poses}
     seqs = [f.seq for f in rec.frames]

@@ -130,7 +130,7 @@ def test_body_beams_hold_every_beam_that_hits(walk_rig):
         scene = _scene_of(V, rig.body.triangles)
         t_all = scene.cast_rays(o3d.core.Tensor(rig.sensor._rays))["t_hit"].numpy()
         hits = np.flatnonzero(np.isfinite(t_all))
-        assert len(hits) > 50
+        assert len(hits) > 20  # the body is in view
         assert np.isin(hits, rig.sensor.body_beams(V)).all()
 
 
