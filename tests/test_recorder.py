@@ -435,13 +435,15 @@ def test_recording_api_round_trip(live, tmp_path):
     bvhio = pytest.importorskip("bvhio")
     feeder, listener = calibrate_and_track(live.url, live.ws_url)
     try:
+        # the last pose streamed before the request: the recording holds nothing older (the
+        # client can only lag behind the server, so this bound does not depend on the load)
+        seq0 = listener.poses()[-1]["seq"]
         r = httpx.post(f"{live.url}/api/sensors/x/recordings")
         assert r.status_code == 201, r.text
         rid = r.json()["id"]
         assert r.json()["active"] is True
         assert httpx.post(f"{live.url}/api/sensors/x/recordings").status_code == 409
         assert httpx.post(f"{live.url}/api/sensors/nobody/recordings").status_code == 404
-        seq0 = listener.poses()[-1]["seq"]
         time.sleep(1.6)
         listed = httpx.get(f"{live.url}/api/recordings").json()
         assert listed[0]["id"] == rid and listed[0]["active"] and listed[0]["frames"] > 0
@@ -480,7 +482,7 @@ def test_recording_api_round_trip(live, tmp_path):
         ref = np.array([list(j.PositionWorld) for j in layout]) * 0.01
         assert np.abs(ref - p.positions).max() < 1e-4, f"seq {p.seq}: BVH FK differs from the streamed pose"
         checked += 1
-    assert checked >= 20 and rec.poses[0].seq > seq0 - 3
+    assert checked >= 20 and rec.poses[0].seq > seq0
     assert httpx.get(f"{live.url}/api/recordings/{rid}.mcap").content[:8] == b"\x89MCAP0\r\n"
     assert httpx.get(f"{live.url}/api/recordings/nope.bvh").status_code == 404
     assert httpx.delete(f"{live.url}/api/recordings/{rid}").status_code == 204
