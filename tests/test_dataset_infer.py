@@ -97,7 +97,7 @@ def test_evaluate_scores_every_row_on_a_clip(short_clip, tmp_path, capsys):
     assert doc["clips"] == [short_clip.name]
     rows = doc["rows"]
     assert set(rows) == {"MOVIN (ours)", "MOVIN (ours), no IK", "MOVIN (ours), no IK, no smoothing",
-                         "non-learned baseline"}
+                         "MOVIN (ours), no body scale", "non-learned baseline"}
     for row in rows.values():
         assert row["frames_total"] == 40 and row["n_frames"] + row["frames_without_pose"] == 40
         for key in ("joint_pos_cm", "joint_rot_deg", "pelvis_pos_cm", "pelvis_rot_deg", "jitter_ratio",
