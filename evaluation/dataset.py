@@ -82,15 +82,16 @@ class SessionFrames:
 
 
 def calibrate_and_segment(session: dict, cfg: MovinConfig) -> SessionFrames:
+    """The live calibration and segmentation of a simulated session (its arrays, read through the
+    one session-file reader, `sim.session_file.SessionFile`)."""
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
-    from model.sensor import SensorSpec
+    from sim.session_file import SessionFile
 
-    offsets = session["frame_offsets"]
-    points = session["points"]
-    frames = [points[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
-    n_empty = int(session["empty_frames"])
-    calibration = calibrate_empty_room(frames[:n_empty], SensorSpec.from_json(str(session["sensor"])))
+    sf = session if isinstance(session, SessionFile) else SessionFile(session)
+    frames = sf.frames()
+    n_empty = sf.empty_frames
+    calibration = calibrate_empty_room(frames[:n_empty], sf.sensor)
     seg = Segmenter(calibration)
     clip_frames = frames[n_empty:]
     sampled = np.zeros((len(clip_frames), cfg.n_points, 3), np.float32)
@@ -100,7 +101,7 @@ def calibrate_and_segment(session: dict, cfg: MovinConfig) -> SessionFrames:
         s = seg.apply(f)
         sampled[i], valid[i] = s.sampled, s.valid
     seg_ms = (time.perf_counter() - t0) * 1000 / max(1, len(clip_frames))
-    T_cal_clip = calibration.T_world_sensor @ np.linalg.inv(session["T_world_sensor"])
+    T_cal_clip = calibration.T_world_sensor @ np.linalg.inv(sf.T_world_sensor)
     return SessionFrames(sampled, valid, T_cal_clip, seg_ms)
 
 
