@@ -144,6 +144,18 @@ def _instanced_scene(body: BodyMesh, far: float, nthreads: int):
 METHODS = ("instanced", "rebuild")
 
 
+def kept_returns(t: np.ndarray, fg: np.ndarray, min_range: float, max_range: float, noise, rng: np.random.Generator
+                 ) -> np.ndarray:
+    """Indices of the rays that return: in range, then beam dropout, then the body's own dropout
+    (the draws in that order, so a session is reproducible from its seed)."""
+    valid = (t >= min_range) & (t <= max_range)
+    if noise.dropout > 0:
+        valid &= rng.random(len(t)) >= noise.dropout
+    if noise.body_dropout > 0:
+        valid &= ~fg | (rng.random(len(t)) >= noise.body_dropout)
+    return np.flatnonzero(valid)
+
+
 class VirtualLidarSensor:
     """A mounted sensor in a static room; `scan(pose, rng)` gives one frame.
 
@@ -301,12 +313,7 @@ class VirtualLidarSensor:
 
         frame: the session frame (the grid is the same in every frame, so it is not used)."""
         t, fg = self.true_ranges(pose)
-        valid = (t >= self.spec.min_range) & (t <= self.spec.max_range)
-        if self.noise.dropout > 0:
-            valid &= rng.random(len(t)) >= self.noise.dropout
-        if self.noise.body_dropout > 0:
-            valid &= ~fg | (rng.random(len(t)) >= self.noise.body_dropout)
-        beams = np.flatnonzero(valid)
+        beams = kept_returns(t, fg, self.spec.min_range, self.spec.max_range, self.noise, rng)
         r = t[beams]
         if self.noise.range_std > 0:
             r += np.float32(self.noise.range_std) * rng.standard_normal(len(r), dtype=np.float32)
@@ -424,12 +431,7 @@ class ProfileLidarSensor:
         """Frame `frame` of the session: the body at `pose`, or None for the empty room."""
         s_dirs = self.rays(frame)[0]
         t, fg = self.true_ranges(pose, frame)
-        valid = (t >= self.profile.min_range) & (t <= self.profile.max_range)
-        if self.noise.dropout > 0:
-            valid &= rng.random(len(t)) >= self.noise.dropout
-        if self.noise.body_dropout > 0:
-            valid &= ~fg | (rng.random(len(t)) >= self.noise.body_dropout)
-        beams = np.flatnonzero(valid)
+        beams = kept_returns(t, fg, self.profile.min_range, self.profile.max_range, self.noise, rng)
         r = t[beams]
         std = self.noise.range_std + self.noise.range_std_quadratic * np.square(r)
         if np.any(std > 0):
