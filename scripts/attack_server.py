@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
+import bench_server  # noqa: E402
 from bench_server import free_port, pace, sim_frames  # noqa: E402
 
 from server.protocol import encode_lidar_frame  # noqa: E402
@@ -54,39 +55,16 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 REF = "ref"
 
 
-class Server:
+class Server(bench_server.Server):
+    """`movin serve` with the attack's token, and its memory."""
+
     def __init__(self, data_dir: str, port: int, log: Path, env: dict[str, str]) -> None:
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--data-dir", data_dir,
-               "--log-level", "warning"]
+        super().__init__(None, data_dir, port, log, env={"MOVIN_TOKEN": TOKEN, **env})
         self.log_path = log
-        self.log = open(log, "w")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT,
-                                     env={**os.environ, "MOVIN_TOKEN": TOKEN, **env})
-        self.port = port
-        self.url = f"http://127.0.0.1:{port}"
-        self.ws = f"ws://127.0.0.1:{port}"
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(self.url + "/api/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"server did not start; see {log}")
-            time.sleep(0.2)
         self.ps = psutil.Process(self.proc.pid)
 
     def rss_mb(self) -> float:
         return self.ps.memory_info().rss / 2**20
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
 
 
 # --- attacks: each runs in a child process (python scripts/attack_server.py --attack NAME PORT) -------

@@ -74,13 +74,16 @@ def sim_frames(n_clip: int = 150) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 
 class Server:
-    def __init__(self, checkpoint: str | None, data_dir: str, port: int, log: Path) -> None:
+    def __init__(self, checkpoint: str | None, data_dir: str, port: int, log: Path,
+                 env: dict[str, str] | None = None) -> None:
         cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--data-dir", data_dir,
                "--log-level", "warning"]
         if checkpoint:
             cmd += ["--checkpoint", checkpoint]
         self.log = open(log, "w")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT,
+                                     env={**os.environ, **(env or {})})
+        self.port = port
         self.url = f"http://127.0.0.1:{port}"
         self.ws = f"ws://127.0.0.1:{port}"
         deadline = time.monotonic() + 120

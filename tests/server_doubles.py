@@ -77,3 +77,21 @@ def scene(n_empty: int = 12, n_people: int = 40) -> Scene:
         body = synthetic.person(0.3 * np.sin(i / 6), 3.0 + 0.5 * np.cos(i / 9), phase=i * 0.4)
         people.append(synthetic.render(spec, T, room, [body], rng=rng)[0])
     return Scene(empty, people, T)
+
+
+def wait_until(predicate, timeout: float = 10.0, step: float = 0.02) -> bool:
+    """Poll ``predicate`` until it holds (True) or ``timeout`` seconds pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step)
+    return False
+
+
+def sensor_info(srv, sensor: str) -> dict | None:
+    """``GET /api/sensors/{sensor}`` of a running server, or None when it has no such sensor."""
+    import httpx
+
+    r = httpx.get(f"{srv.url}/api/sensors/{sensor}")
+    return r.json() if r.status_code == 200 else None

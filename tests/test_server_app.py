@@ -22,7 +22,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from server_doubles import fake_factory, scene
+from server_doubles import fake_factory, scene, sensor_info, wait_until
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -38,23 +38,12 @@ def _frame(points, t=None) -> bytes:
     return encode_lidar_frame(time.time() if t is None else t, points)
 
 
+
 def _open(url: str, **kw):
     """A connection kept open across statements (connect() wants a ``with`` otherwise)."""
     return connect(url, **kw).__enter__()
 
 
-def _wait(predicate, timeout=5.0, step=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return False
-
-
-def _sensor(srv, sensor):
-    r = httpx.get(f"{srv.url}/api/sensors/{sensor}")
-    return r.json() if r.status_code == 200 else None
 
 
 class Feeder:
@@ -86,11 +75,11 @@ class Feeder:
 def calibrate(srv, sensor, ws, sc, token=None):
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     ws.send(_frame(sc.empty[0]))
-    assert _wait(lambda: _sensor(srv, sensor) is not None)  # the session exists: no start-up burst
+    assert wait_until(lambda: sensor_info(srv, sensor) is not None)  # the session exists: no start-up burst
     for f in sc.empty[1:5]:
         ws.send(_frame(f))
         time.sleep(0.03)
-    assert _wait(lambda: (_sensor(srv, sensor) or {}).get("frames_processed", 0) >= 5)
+    assert wait_until(lambda: (sensor_info(srv, sensor) or {}).get("frames_processed", 0) >= 5)
     r = httpx.post(f"{srv.url}/api/sensors/{sensor}/calibration/ground", json={"frames": 5}, headers=headers)
     assert r.status_code == 200, r.text
     feeder = Feeder(ws, sc.empty, hz=40)
@@ -144,7 +133,7 @@ def live(tmp_path_factory, sc):
     calibrate(srv, "good", ws, sc)
     counter = PoseCounter(srv, "good")
     feeder = Feeder(ws, sc.people, hz=20)
-    assert _wait(lambda: len(counter.arrivals) >= 5)
+    assert wait_until(lambda: len(counter.arrivals) >= 5)
     yield srv, feeder, counter
     feeder.stop()
     counter.close()
@@ -161,15 +150,15 @@ class Unharmed:
         self.srv, self.feeder, self.counter = live
 
     def check(self):
-        received = _sensor(self.srv, "good")["frames_in"]
+        received = sensor_info(self.srv, "good")["frames_in"]
         poses = len(self.counter.messages)
 
         def drained():
-            info = _sensor(self.srv, "good")
+            info = sensor_info(self.srv, "good")
             return info["frames_processed"] + info["frames_dropped"] >= received
 
-        assert _wait(drained, 20), f"'good' did not get through the {received} frames it received"
-        assert _wait(lambda: len(self.counter.messages) > poses, 20), "'good' stopped sending poses"
+        assert wait_until(drained, 20), f"'good' did not get through the {received} frames it received"
+        assert wait_until(lambda: len(self.counter.messages) > poses, 20), "'good' stopped sending poses"
         assert httpx.get(f"{self.srv.url}/api/health").json()["status"] == "ok"
 
 
@@ -180,7 +169,7 @@ class RateWatch:
         self.srv, self.feeder, self.counter = live
         self.t0 = time.monotonic()
         self.sent0 = self.feeder.sent
-        self.dropped0 = _sensor(self.srv, "good")["frames_dropped"]
+        self.dropped0 = sensor_info(self.srv, "good")["frames_dropped"]
 
     def check(self):
         time.sleep(0.3)  # let the last frames through
@@ -189,7 +178,7 @@ class RateWatch:
         got = self.counter.since(self.t0)
         assert sent >= 0.8 * 20 * (elapsed - 0.1), f"feeder fell behind: {sent} frames in {elapsed:.2f} s"
         assert got >= 0.8 * sent, f"'good' got {got} poses for {sent} frames in {elapsed:.2f} s"
-        assert _sensor(self.srv, "good")["frames_dropped"] == self.dropped0
+        assert sensor_info(self.srv, "good")["frames_dropped"] == self.dropped0
 
 
 def _never_reading_pose_client(srv) -> socket.socket:
@@ -231,7 +220,7 @@ def test_stream_skeleton_then_poses_json_and_binary(live):
     binary = PoseCounter(srv, "good", fmt="binary")
     try:
         assert binary.skeleton == skel  # the same message in both encodings
-        assert _wait(lambda: len(binary.messages) >= 5)
+        assert wait_until(lambda: len(binary.messages) >= 5)
         messages = list(binary.messages)
         seqs = [m["seq"] for m in messages]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
@@ -293,8 +282,8 @@ def test_malformed_frames_are_answered_and_the_session_goes_on(live, sc):
             assert error["type"] == "error" and expected in error["message"], (expected, error)
         ws.send(_frame(sc.empty[0]))
         ws.send(json.dumps({"timestamp": 2.0, "points": sc.empty[1][:100].tolist()}))
-        assert _wait(lambda: _sensor(srv, "bad")["frames_processed"] == 2)
-        assert _sensor(srv, "bad")["frames_rejected"] == len(BAD_FRAMES)
+        assert wait_until(lambda: sensor_info(srv, "bad")["frames_processed"] == 2)
+        assert sensor_info(srv, "bad")["frames_rejected"] == len(BAD_FRAMES)
     metrics = httpx.get(f"{srv.url}/api/metrics").text
     assert f'movin_frames_dropped_total{{reason="invalid",sensor="bad"}} {len(BAD_FRAMES)}' in metrics
     watch.check()
@@ -331,7 +320,7 @@ with connect("{srv.ws_url}/ws/lidar/huge", max_size=None, close_timeout=2) as ws
     sock.close()
     assert reply[0] == 0x88 and struct.unpack("!H", reply[2:4])[0] == 1009, reply  # close, message too big
     assert b"exceeds limit" in reply
-    info = _sensor(srv, "huge")
+    info = sensor_info(srv, "huge")
     assert info["frames_in"] == 0 and info["clients"].get("ingest", 0) == 0
     watch.check()
 
@@ -359,10 +348,10 @@ def test_a_client_that_disconnects_mid_frame(live, sc):
     masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload[:5000]))
     sock.sendall(header + masked)  # half a frame, then gone
     sock.close()
-    assert _wait(lambda: (_sensor(srv, "cut") or {}).get("clients", {}).get("ingest", 0) == 0)
+    assert wait_until(lambda: (sensor_info(srv, "cut") or {}).get("clients", {}).get("ingest", 0) == 0)
     with connect(f"{srv.ws_url}/ws/lidar/cut") as ws:  # the sensor takes a new connection
         ws.send(_frame(sc.empty[0]))
-        assert _wait(lambda: _sensor(srv, "cut")["frames_processed"] == 1)
+        assert wait_until(lambda: sensor_info(srv, "cut")["frames_processed"] == 1)
     watch.check()
 
 
@@ -372,7 +361,7 @@ def test_a_pose_client_that_never_reads(live):
     sock = _never_reading_pose_client(srv)
     try:
         time.sleep(2.0)  # ...and never reads
-        clients = _sensor(srv, "good")["clients"]
+        clients = sensor_info(srv, "good")["clients"]
         assert clients.get("pose", 0) >= 2  # it is connected, the fixture's client too
         watch.check()
     finally:
@@ -395,11 +384,11 @@ def test_rate_limit_drops_and_reports(live, sc):
     watch.check()
 
 
-def test_a_new_driver_takes_over_the_sensor(live, sc):
+def test_a_new_driver_takes_over_thesensor_info(live, sc):
     srv = live[0]
     first = _open(f"{srv.ws_url}/ws/lidar/takeover")
     first.send(_frame(sc.empty[0]))
-    assert _wait(lambda: (_sensor(srv, "takeover") or {}).get("frames_processed") == 1)
+    assert wait_until(lambda: (sensor_info(srv, "takeover") or {}).get("frames_processed") == 1)
     with connect(f"{srv.ws_url}/ws/lidar/takeover") as second:
         second.send(_frame(sc.empty[0]))
         first.send(_frame(sc.empty[0]))
@@ -408,7 +397,7 @@ def test_a_new_driver_takes_over_the_sensor(live, sc):
             first.recv(timeout=5)
         assert first.protocol.close_rcvd.code == 4409
         second.send(_frame(sc.empty[0]))
-        assert _wait(lambda: _sensor(srv, "takeover")["frames_processed"] == 3)
+        assert wait_until(lambda: sensor_info(srv, "takeover")["frames_processed"] == 3)
 
 
 # --- REST ----------------------------------------------------------------------------------------
@@ -439,7 +428,7 @@ def test_calibration_rest_round_trip(live, sc):
     assert doc["format"] == "movin-calibration" and doc["background"]["kind"] == "beam"
     with connect(f"{srv.ws_url}/ws/lidar/rt") as ws:
         ws.send(_frame(sc.empty[0]))
-        assert _wait(lambda: (_sensor(srv, "rt") or {}).get("frames_processed") == 1)
+        assert wait_until(lambda: (sensor_info(srv, "rt") or {}).get("frames_processed") == 1)
         r = httpx.post(f"{base}/rt/calibration/background", json={"frames": 3, "wait": False})
         assert r.status_code == 409 and "ground" in r.json()["detail"]
         bad = dict(doc, T_world_sensor=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 2]])
@@ -456,10 +445,10 @@ def test_calibration_rest_round_trip(live, sc):
         assert r.status_code == 202 and r.json()["status"] == "capturing"
         assert httpx.get(f"{base}/rt/calibration/background").json()["status"] == "capturing"
         assert httpx.delete(f"{base}/rt/calibration").status_code == 409  # capture running
-    assert _wait(lambda: httpx.get(f"{base}/rt/calibration/background").json()["status"] == "failed", 15)
+    assert wait_until(lambda: httpx.get(f"{base}/rt/calibration/background").json()["status"] == "failed", 15)
     assert httpx.delete(f"{base}/rt/calibration").status_code == 204
     assert httpx.get(f"{base}/rt/calibration").status_code == 404
-    assert _sensor(srv, "rt")["state"] == "uncalibrated"
+    assert sensor_info(srv, "rt")["state"] == "uncalibrated"
 
 
 def test_calibration_survives_a_restart(tmp_path, sc):
@@ -473,10 +462,10 @@ def test_calibration_survives_a_restart(tmp_path, sc):
         counter = PoseCounter(srv, "keep")
         try:
             with connect(f"{srv.ws_url}/ws/lidar/keep") as ws:
-                assert _sensor(srv, "keep")["state"] == "tracking"
+                assert sensor_info(srv, "keep")["state"] == "tracking"
                 for f in sc.people[:5]:
                     ws.send(_frame(f))
-                assert _wait(lambda: len(counter.messages) >= 3)
+                assert wait_until(lambda: len(counter.messages) >= 3)
         finally:
             counter.close()
 
@@ -501,10 +490,10 @@ def test_token_guards_writes_and_ingest(tmp_path, sc):
                 assert ws.protocol.close_rcvd.code == 1008 and ws.protocol.close_rcvd.reason == ""
         with connect(f"{srv.ws_url}/ws/lidar/x?token=s3cret") as ws:
             ws.send(_frame(sc.empty[0]))
-            assert _wait(lambda: (_sensor(srv, "x") or {}).get("frames_processed") == 1)
+            assert wait_until(lambda: (sensor_info(srv, "x") or {}).get("frames_processed") == 1)
         with connect(f"{srv.ws_url}/ws/lidar/y", additional_headers={"Authorization": "Bearer s3cret"}) as ws:
             ws.send(_frame(sc.empty[0]))
-            assert _wait(lambda: (_sensor(srv, "y") or {}).get("frames_processed") == 1)
+            assert wait_until(lambda: (sensor_info(srv, "y") or {}).get("frames_processed") == 1)
 
 
 # --- sources -------------------------------------------------------------------------------------
@@ -522,8 +511,8 @@ def test_replay_source_calibrates_from_its_empty_prefix_and_streams(tmp_path, sc
     with ServerThread(app) as srv:
         counter = PoseCounter(srv, "rp")
         try:
-            assert _wait(lambda: len(counter.arrivals) >= 12, 10)
-            info = _sensor(srv, "rp")
+            assert wait_until(lambda: len(counter.arrivals) >= 12, 10)
+            info = sensor_info(srv, "rp")
             assert info["state"] == "tracking" and info["capture"]["status"] == "done"
             assert info["source"].startswith("replay:")
             with connect(f"{srv.ws_url}/ws/lidar/rp") as ws:  # a driver may not hijack a source's sensor
@@ -552,11 +541,11 @@ def test_replay_of_a_recording_uses_the_recorded_calibration(tmp_path, sc):
     with ServerThread(app) as srv:
         counter = PoseCounter(srv, "cam")
         try:
-            assert _wait(lambda: len(counter.arrivals) >= 10, 10)
+            assert wait_until(lambda: len(counter.arrivals) >= 10, 10)
         finally:
             counter.close()
         doc = httpx.get(f"{srv.url}/api/sensors/cam/calibration").json()
-        assert abs(doc["ground"]["height"] - 1.3) < 0.05 and _sensor(srv, "cam")["state"] == "tracking"
+        assert abs(doc["ground"]["height"] - 1.3) < 0.05 and sensor_info(srv, "cam")["state"] == "tracking"
     assert not (data / "calibrations" / "cam.json").exists()  # a replay does not overwrite the sensor's own
     with pytest.raises(ValueError, match="no such file"):
         make_source(f"replay:{tmp_path / 'missing.mcap'}", "cam")

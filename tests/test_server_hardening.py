@@ -22,7 +22,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from server_doubles import fake_factory, scene
+from server_doubles import fake_factory, scene, sensor_info, wait_until
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -44,18 +44,6 @@ ROOT = Path(__file__).resolve().parents[1]
 # --- helpers ---------------------------------------------------------------------------------------
 
 
-def _wait(predicate, timeout=10.0, step=0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return False
-
-
-def _sensor(srv, sensor):
-    r = httpx.get(f"{srv.url}/api/sensors/{sensor}")
-    return r.json() if r.status_code == 200 else None
 
 
 def _frame(points, t=None) -> bytes:
@@ -228,7 +216,7 @@ def test_request_guard_reads_no_body_without_the_token_and_stops_at_the_limit():
 # --- 2. JSON ingest cannot take the interpreter from other sensors ----------------------------------
 
 
-def test_token_bucket_charges_a_cost_and_says_how_long_to_wait():
+def test_token_bucket_charges_a_cost_and_says_how_long_towait_until():
     now = [0.0]
     bucket = TokenBucket(1000, 2000, clock=lambda: now[0])
     assert bucket.take(1500) and not bucket.take(1000)
@@ -250,12 +238,12 @@ def test_json_over_the_size_limit_is_refused_and_over_the_budget_waits(tmp_path,
             t0 = time.monotonic()
             for _ in range(4):  # the burst (10,000: one second) pays for one; 10,000 a second for the rest
                 ws.send(small)
-            assert _wait(lambda: (_sensor(srv, "j") or {}).get("frames_processed") == 4)
+            assert wait_until(lambda: (sensor_info(srv, "j") or {}).get("frames_processed") == 4)
             assert time.monotonic() - t0 >= (4 * len(small) - 10_000) / 10_000 - 0.05  # read no faster
-            info = _sensor(srv, "j")
+            info = sensor_info(srv, "j")
             assert info["frames_rejected"] == 1 and info["frames_dropped"] == 0  # slowed down, not dropped
             ws.send(_frame(sc.empty[0]))  # binary frames do not pay the JSON budget
-            assert _wait(lambda: _sensor(srv, "j")["frames_processed"] == 5)
+            assert wait_until(lambda: sensor_info(srv, "j")["frames_processed"] == 5)
 
 
 # --- 3. timeouts for incomplete requests, a cap on connections ------------------------------------
@@ -285,7 +273,7 @@ def test_over_the_connection_cap_a_new_client_is_refused_and_sensors_go_on(tmp_p
     with _server(tmp_path, max_connections=4) as srv, _Errors() as errors:
         sensor = connect(f"{srv.ws_url}/ws/lidar/keep").__enter__()
         sensor.send(_frame(sc.empty[0]))
-        assert _wait(lambda: (_sensor(srv, "keep") or {}).get("frames_processed") == 1)
+        assert wait_until(lambda: (sensor_info(srv, "keep") or {}).get("frames_processed") == 1)
         idle = [_raw(srv) for _ in range(3)]  # with the sensor: 4 open
         time.sleep(0.3)
         refused = _raw(srv)
@@ -299,8 +287,8 @@ def test_over_the_connection_cap_a_new_client_is_refused_and_sensors_go_on(tmp_p
             time.sleep(0.05)
         for sock in idle + [refused]:
             sock.close()
-        assert _wait(lambda: _try_health(srv))  # room again
-        assert _wait(lambda: _sensor(srv, "keep")["frames_processed"] == 6)
+        assert wait_until(lambda: _try_health(srv))  # room again
+        assert wait_until(lambda: sensor_info(srv, "keep")["frames_processed"] == 6)
         sensor.close()
     assert not errors.records
 
@@ -436,8 +424,8 @@ def test_hostile_json_frames_get_an_error_and_the_connection_goes_on(tmp_path, s
                 error = json.loads(ws.recv(timeout=10))
                 assert error["type"] == "error" and message in error["message"] and error["frame"] == i, error
             ws.send(_frame(sc.empty[0]))
-            assert _wait(lambda: (_sensor(srv, "h") or {}).get("frames_processed") == 1)
-            assert _sensor(srv, "h")["frames_rejected"] == len(HOSTILE_JSON)
+            assert wait_until(lambda: (sensor_info(srv, "h") or {}).get("frames_processed") == 1)
+            assert sensor_info(srv, "h")["frames_rejected"] == len(HOSTILE_JSON)
     assert not errors.records
 
 
@@ -470,25 +458,25 @@ def test_stream_clients_that_never_read_are_closed_on_every_stream(tmp_path, sc)
         ingest = connect(f"{srv.ws_url}/ws/lidar/s").__enter__()
         feeder = _Feeder(ingest, sc.people)
         try:
-            assert _wait(lambda: (_sensor(srv, "s") or {}).get("frames_processed", 0) >= 2)
+            assert wait_until(lambda: (sensor_info(srv, "s") or {}).get("frames_processed", 0) >= 2)
             stuck = {}
             for kind, path in (("pose", "/ws/pose/s"), ("points", "/ws/points/s?max_points=100000")):
                 sock = _raw(srv, rcvbuf=4096)
                 sock.sendall(_handshake(path))  # ...and never reads
                 stuck[kind] = sock
-            assert _wait(lambda: _sensor(srv, "s")["clients"].get("points", 0) == 1, 5)
+            assert wait_until(lambda: sensor_info(srv, "s")["clients"].get("points", 0) == 1, 5)
             t0 = time.monotonic()
-            assert _wait(lambda: not _sensor(srv, "s")["clients"].get("pose")
-                         and not _sensor(srv, "s")["clients"].get("points"), 30), _sensor(srv, "s")["clients"]
+            assert wait_until(lambda: not sensor_info(srv, "s")["clients"].get("pose")
+                         and not sensor_info(srv, "s")["clients"].get("points"), 30), sensor_info(srv, "s")["clients"]
             assert time.monotonic() - t0 < 30
             # a client that reads is not touched
             with connect(f"{srv.ws_url}/ws/pose/s") as reader:
                 reader.recv(timeout=5)
                 time.sleep(2.0)  # two ping intervals
-                assert _sensor(srv, "s")["clients"].get("pose") == 1
+                assert sensor_info(srv, "s")["clients"].get("pose") == 1
             for sock in stuck.values():
                 sock.close()
-            assert feeder.sent > 0 and _sensor(srv, "s")["clients"].get("ingest") == 1  # the sensor reads: kept
+            assert feeder.sent > 0 and sensor_info(srv, "s")["clients"].get("ingest") == 1  # the sensor reads: kept
         finally:
             feeder.stop()
             ingest.close()
