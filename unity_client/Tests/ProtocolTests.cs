@@ -112,6 +112,54 @@ namespace Movin.Client.Tests
         }
 
         [MovinTest]
+        public static void JsonNumbersParseToTheNearestDouble()
+        {
+            // Python's shortest reprs (what the server sends) and their bits, from struct.pack("<d").
+            // Mono's double.Parse reads the first one a unit in the last place low.
+            var cases = new Dictionary<string, long> {
+                {"1797351112.178599", 4745325444952976939L},
+                {"1807066095.123594", 4745366192544803063L},
+                {"1801876587.3963342", 4745344426171784586L},
+                {"1816879146.3697948", 4745407351464897208L},
+                {"1799524200.7786255", 4745334559547184384L},
+                {"1813427572.3077998", 4745392874514002686L},
+                {"1808321779.6859767", 4745371459267585803L},
+                {"1799091079.9218404", 4745332742906642287L},
+                {"1812574184.1742818", 4745389295144740719L},
+                {"1798475981.9318588", 4745330162998682515L},
+                {"1810360482.6884706", 4745380010207743975L},
+                {"1799446774.8858378", 4745334234799452561L},
+                {"0.1", 4591870180066957722L},
+                {"2.2250738585072014e-308", 4503599627370496L},
+                {"5e-324", 1L},
+                {"1.7976931348623157e+308", 9218868437227405311L},
+                {"9007199254740993", 4845873199050653696L},  // a tie: to the even neighbour
+                {"123456789012345678901234567890", 5042042089369253694L},
+                {"-0.30000000000000004", -4624296097384025292L},
+                {"1e23", 4950912855330343670L},
+                {"4.35e-7", 4511816545050689183L},
+            };
+            foreach (var c in cases)
+            {
+                double v = MovinJson.Parse(c.Key).Number;
+                Check.Equal(c.Value, BitConverter.DoubleToInt64Bits(v), "bits of " + c.Key);
+            }
+            // and every double printed with G17 reads back as itself
+            var random = new Random(11);
+            var bytes = new byte[8];
+            for (int i = 0; i < 20000; i++)
+            {
+                random.NextBytes(bytes);
+                double d = BitConverter.ToDouble(bytes, 0);
+                if (double.IsNaN(d) || double.IsInfinity(d)) continue;
+                string text = MovinJson.FormatDouble(d);
+                Check.Equal(BitConverter.DoubleToInt64Bits(d), BitConverter.DoubleToInt64Bits(MovinJson.Parse(text).Number),
+                            "round trip of " + text);
+            }
+            Check.Throws<JsonParseException>(() => MovinJson.Parse("1.8e308"), "number out of range", "past the largest double");
+        }
+
+        [MovinTest]
         public static void JsonSampleDecodesToTheSameValues()
         {
             var expected = SampleJson();

@@ -233,8 +233,9 @@ namespace Movin.Client.Core
                 if (_at == exp) throw Error("an exponent needs digits");
             }
             double v;
-            if (!double.TryParse(_text.Substring(start, _at - start), NumberStyles.Float,
-                                 CultureInfo.InvariantCulture, out v) || double.IsInfinity(v))
+            string token = _text.Substring(start, _at - start);
+            if (!double.TryParse(token, NumberStyles.Float, CultureInfo.InvariantCulture, out v)
+                || double.IsInfinity(v = ExactDouble.Correct(token, v)))
             {
                 _at = start;
                 throw Error("number out of range");
@@ -242,6 +243,155 @@ namespace Movin.Client.Core
             // .NET Framework and Mono parse "-0.0" as +0; the stream's floats keep their sign.
             if (v == 0.0 && _text[start] == '-') v = -0.0;
             return JsonValue.FromNumber(v);
+        }
+    }
+
+    /// Decimal text to the nearest double (ties to even), as IEEE 754 and Python require.
+    /// Mono's double.Parse can be one unit in the last place off: it reads "1797351112.178599"
+    /// as 1797351112.1785989, the double below. Numbers under 2^53 in their digits with small
+    /// exponents (nearly all the stream sends) take one exact division; the rest are checked
+    /// against the midpoints to their neighbours with exact integer arithmetic.
+    static class ExactDouble
+    {
+        const int MaxDigits = 800, MaxExponent = 800;  // far past any double; beyond, trust Parse
+
+        static readonly double[] Pow10 = {
+            1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11,
+            1e12, 1e13, 1e14, 1e15, 1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22 };
+
+        /// The double nearest to the JSON number `token`, starting from Parse's `guess`.
+        public static double Correct(string token, double guess)
+        {
+            if (double.IsNaN(guess)) return guess;
+            bool negative = token[0] == '-';
+            var digits = new StringBuilder();
+            int exponent = 0, i = negative ? 1 : 0;
+            for (; i < token.Length && char.IsDigit(token[i]); i++) digits.Append(token[i]);
+            if (i < token.Length && token[i] == '.')
+                for (i++; i < token.Length && char.IsDigit(token[i]); i++) { digits.Append(token[i]); exponent--; }
+            if (i < token.Length)  // e or E
+            {
+                int e;
+                if (!int.TryParse(token.Substring(i + 1), NumberStyles.AllowLeadingSign,
+                                  CultureInfo.InvariantCulture, out e) || Math.Abs(e) > MaxExponent) return guess;
+                exponent += e;
+            }
+            string m = digits.ToString().TrimStart('0');
+            int trailing = m.Length - m.TrimEnd('0').Length;
+            m = m.Substring(0, m.Length - trailing);
+            exponent += trailing;
+            if (m.Length == 0) return guess;  // zero, with its sign
+            if (m.Length > MaxDigits || Math.Abs(exponent) > MaxExponent) return guess;
+            // Parse may round a number near the ends of the range to 0 or infinity; walk from there.
+            double start = double.IsInfinity(guess) ? double.MaxValue : guess == 0.0 ? double.Epsilon : Math.Abs(guess);
+            double magnitude;
+            ulong small;
+            if (m.Length <= 19 && ulong.TryParse(m, NumberStyles.None, CultureInfo.InvariantCulture, out small)
+                && small < (1UL << 53) && Math.Abs(exponent) <= 22)
+            {
+                // Both operands are exact doubles, so one IEEE operation rounds correctly.
+                magnitude = exponent >= 0 ? small * Pow10[exponent] : small / Pow10[-exponent];
+            }
+            else magnitude = Nearest(Natural.FromDigits(m), exponent, start);
+            return negative ? -magnitude : magnitude;
+        }
+
+        // Walks from `d` to the double nearest M * 10^E.
+        static double Nearest(Natural mantissa, int exponent, double d)
+        {
+            for (int step = 0; step < 64 && !double.IsInfinity(d); step++)
+            {
+                int above = CompareToUpperMidpoint(mantissa, exponent, d);
+                if (above > 0 || (above == 0 && IsOdd(d))) { d = Next(d); continue; }
+                if (d == 0.0) return d;
+                double below = Previous(d);
+                int under = CompareToUpperMidpoint(mantissa, exponent, below);
+                if (under < 0 || (under == 0 && IsOdd(d))) { d = below; continue; }
+                return d;
+            }
+            return d;
+        }
+
+        static bool IsOdd(double d) { return (BitConverter.DoubleToInt64Bits(d) & 1) != 0; }
+        static double Next(double d) { return BitConverter.Int64BitsToDouble(BitConverter.DoubleToInt64Bits(d) + 1); }
+        static double Previous(double d) { return BitConverter.Int64BitsToDouble(BitConverter.DoubleToInt64Bits(d) - 1); }
+
+        // Sign of M * 10^E - (d + ulp(d)/2) for d >= 0, in integers: (2m + 1) * 2^(k - 1) is the midpoint.
+        static int CompareToUpperMidpoint(Natural mantissa, int exponent, double d)
+        {
+            long bits = BitConverter.DoubleToInt64Bits(d);
+            int biased = (int)((bits >> 52) & 0x7FF);
+            long fraction = bits & ((1L << 52) - 1);
+            long m = biased == 0 ? fraction : fraction | (1L << 52);
+            int k = (biased == 0 ? 1 : biased) - 1075;
+            Natural left = mantissa.Times10(Math.Max(exponent, 0)).Times2(Math.Max(1 - k, 0));
+            Natural right = Natural.From((ulong)(2 * m + 1)).Times10(Math.Max(-exponent, 0)).Times2(Math.Max(k - 1, 0));
+            return Natural.Compare(left, right);
+        }
+    }
+
+    /// A non-negative integer of any size (little-endian 32-bit limbs), with just what ExactDouble needs.
+    sealed class Natural
+    {
+        readonly List<uint> _limbs;
+
+        Natural(List<uint> limbs) { _limbs = limbs; Trim(); }
+
+        public static Natural From(ulong v) { return new Natural(new List<uint> { (uint)v, (uint)(v >> 32) }); }
+
+        public static Natural FromDigits(string digits)
+        {
+            var n = new Natural(new List<uint> { 0 });
+            foreach (char c in digits) n = n.MultiplyAdd(10, (uint)(c - '0'));
+            return n;
+        }
+
+        public Natural Times10(int power)
+        {
+            var n = this;
+            for (; power >= 9; power -= 9) n = n.MultiplyAdd(1000000000u, 0);
+            return power > 0 ? n.MultiplyAdd((uint)Math.Pow(10, power), 0) : n;
+        }
+
+        public Natural Times2(int power)
+        {
+            var limbs = new List<uint>(new uint[power / 32]);
+            int shift = power % 32;
+            uint carry = 0;
+            foreach (uint limb in _limbs)
+            {
+                limbs.Add(shift == 0 ? limb : (limb << shift) | carry);
+                carry = shift == 0 ? 0 : limb >> (32 - shift);
+            }
+            limbs.Add(carry);
+            return new Natural(limbs);
+        }
+
+        Natural MultiplyAdd(uint factor, uint add)
+        {
+            var limbs = new List<uint>(_limbs.Count + 1);
+            ulong carry = add;
+            foreach (uint limb in _limbs)
+            {
+                ulong p = (ulong)limb * factor + carry;
+                limbs.Add((uint)p);
+                carry = p >> 32;
+            }
+            limbs.Add((uint)carry);
+            return new Natural(limbs);
+        }
+
+        void Trim()
+        {
+            while (_limbs.Count > 1 && _limbs[_limbs.Count - 1] == 0) _limbs.RemoveAt(_limbs.Count - 1);
+        }
+
+        public static int Compare(Natural a, Natural b)
+        {
+            if (a._limbs.Count != b._limbs.Count) return a._limbs.Count.CompareTo(b._limbs.Count);
+            for (int i = a._limbs.Count - 1; i >= 0; i--)
+                if (a._limbs[i] != b._limbs[i]) return a._limbs[i].CompareTo(b._limbs[i]);
+            return 0;
         }
     }
 }
