@@ -91,7 +91,13 @@ def calibrate_and_segment(session: dict, cfg: MovinConfig) -> SessionFrames:
     sf = session if isinstance(session, SessionFile) else SessionFile(session)
     frames = sf.frames()
     n_empty = sf.empty_frames
-    calibration = calibrate_empty_room(frames[:n_empty], sf.sensor)
+    if "sensor_profile" in sf:  # any scan pattern: per-beam for the ML-X grid, spherical bins otherwise
+        from calibration.spherical import calibrate_for_profile
+        from sim.profiles import session_profile
+
+        calibration = calibrate_for_profile(frames[:n_empty], session_profile(sf.arrays))
+    else:
+        calibration = calibrate_empty_room(frames[:n_empty], sf.sensor)
     seg = Segmenter(calibration)
     clip_frames = frames[n_empty:]
     sampled = np.zeros((len(clip_frames), cfg.n_points, 3), np.float32)
@@ -159,8 +165,24 @@ class Variation:
         return cls("random", mirror=v % 2 == 1, speed=speed)
 
 
+def training_profile(name: str):
+    """A sensor profile as the training cache simulates it: its pattern, range limits and noise,
+    at the cache's 20 Hz (the model's history counts 20 Hz frames in training). A rosette then
+    gathers half a 10 Hz frame's returns: its pattern is sparser than live, never denser."""
+    from dataclasses import replace
+
+    from model.runtime import HISTORY_RATE_HZ
+    from sim.profiles import get_profile
+
+    return replace(get_profile(name), rate_hz=float(HISTORY_RATE_HZ))
+
+
 def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig, *, mirror: bool = False,
-                   speed: float = 1.0) -> dict:
+                   speed: float = 1.0, profile: str | None = None) -> dict:
+    """One simulated training session of ``clip`` -> the cache's arrays. profile: a sensor profile
+    name (``sim.profiles``) to see the clip through instead of the ML-X grid (its range noise
+    scales the drawn noise, which is the ML-X's, as ``sim.variations`` does)."""
+    from sim.profiles import PROFILES
     from sim.session import simulate_session
 
     motion = read_bvh(clip, fps=None if speed != 1.0 else 20)
@@ -169,12 +191,15 @@ def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig, *, mirror
     if mirror:
         motion = mirror_motion(motion)
     rng = np.random.default_rng(seed)
-    session = simulate_session(
-        motion, seed=seed, empty_frames=10, body=body,
+    sensor = dict(
         sensor_height=float(rng.uniform(0.5, 2.5)), distance=float(rng.uniform(1.5, 6.0)),
         roll_deg=float(rng.normal(0.0, 2.0)), noise_std=float(rng.uniform(0.005, 0.025)),
         dropout=float(rng.uniform(0.0, 0.05)),
     )
+    if profile is not None and profile != "mlx":
+        sensor["profile"] = training_profile(profile)
+        sensor["noise_std"] *= sensor["profile"].range_std / PROFILES["mlx"].range_std
+    session = simulate_session(motion, seed=seed, empty_frames=10, body=body, **sensor)
     sf = calibrate_and_segment(session, cfg)
     n_empty = int(session["empty_frames"])
     root = session["gt_root_positions"][n_empty:]
@@ -186,7 +211,20 @@ def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig, *, mirror
     seq = point_cache(sf.sampled, sf.valid, centroids, cfg)
     seq.update(g=g, x=x, centroids=centroids.astype(np.float32), offsets=session["gt_offsets"].astype(np.float32))
     seq["seg_ms"] = np.float32(sf.seg_time_ms)
+    seq["sensor_profile"] = np.array(profile or "mlx")
     return seq
+
+
+def parse_profiles(text: str) -> list[str]:
+    """``--profiles``: comma-separated profile names, or ``all`` -> the names, checked."""
+    from sim.profiles import PROFILES
+
+    names = list(PROFILES) if text.strip() == "all" else [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in PROFILES]
+    if unknown or not names:
+        raise SystemExit(f"movin dataset: --profiles takes names from {', '.join(PROFILES)} or 'all'; "
+                         f"got {text!r}" + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
+    return names
 
 
 def _atomic_savez(path: Path, **arrays) -> None:
@@ -205,7 +243,11 @@ def cmd_dataset(argv: list[str]) -> int:
     ap.add_argument("--splits", default="train,val", help="sides of the clip split to build (train, val, test)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--part", default="0/1", help="i/n: build only every n-th session from the i-th (parallel runs)")
+    ap.add_argument("--profiles", default="mlx",
+                    help="sensor profiles (sim.profiles) the training sessions are drawn from, comma-separated, "
+                         "or 'all'; each session's own draw (validation stays on the ML-X)")
     args = ap.parse_args(argv)
+    profiles = parse_profiles(args.profiles)
     part, n_parts = (int(v) for v in args.part.split("/"))
     from tqdm import tqdm
 
@@ -233,13 +275,14 @@ def cmd_dataset(argv: list[str]) -> int:
         path.parent.mkdir(exist_ok=True)
         # Training sees many bodies, mirrored and time-warped motion (Variation); validation as captured.
         var = Variation.draw(clip, v, np.random.default_rng(seed + 17)) if split == "train" else Variation()
+        profile = profiles[int(np.random.default_rng(seed + 29).integers(len(profiles)))] if split == "train" else None
         try:
-            seq = build_sequence(clip, seed, var.body, cfg, mirror=var.mirror, speed=var.speed)
+            seq = build_sequence(clip, seed, var.body, cfg, mirror=var.mirror, speed=var.speed, profile=profile)
         except Exception as exc:  # a clip that cannot be simulated is reported and skipped
             bar.write(f"skip {clip.name} v{v}: {type(exc).__name__}: {exc}")
             continue
         _atomic_savez(path, **seq)
         done += 1
-        bar.set_postfix(frames=len(seq["g"]), seg_ms=f"{float(seq['seg_ms']):.2f}")
+        bar.set_postfix(frames=len(seq["g"]), seg_ms=f"{float(seq['seg_ms']):.2f}", sensor=profile or "mlx")
     print(f"dataset: wrote {done} new sequences to {args.out}")
     return 0

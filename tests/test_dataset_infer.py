@@ -37,6 +37,32 @@ def test_build_sequence_features_match_ground_truth(short_clip):
     assert pose["positions"][:, 1].min() > -0.05
 
 
+@pytest.mark.parametrize("profile", ["vlp16", "mid360"])
+def test_build_sequence_through_another_sensor_profile(short_clip, profile):
+    """A training session seen by another scan pattern, at the cache's 20 Hz, calibrated with the
+    spherical background: the person is still found and the same pose features come out."""
+    from evaluation.dataset import training_profile
+
+    assert training_profile(profile).rate_hz == 20.0
+    mlx = build_sequence(short_clip, seed=3, body="original", cfg=MovinConfig())
+    seq = build_sequence(short_clip, seed=3, body="original", cfg=MovinConfig(), profile=profile)
+    assert str(seq["sensor_profile"]) == profile and str(mlx["sensor_profile"]) == "mlx"
+    assert len(seq["g"]) == 40 and seq["present"].mean() > 0.9
+    assert not np.array_equal(seq["points"], mlx["points"])  # another pattern's points
+    # the same motion, the same sensor placement draw: the targets agree up to the calibration
+    assert np.abs(seq["x"] - mlx["x"]).max() < 0.05
+
+
+def test_dataset_profiles_option_names_what_is_wrong():
+    from evaluation.dataset import parse_profiles
+    from sim.profiles import PROFILES
+
+    assert parse_profiles("all") == list(PROFILES)
+    assert parse_profiles("mlx, vlp16") == ["mlx", "vlp16"]
+    with pytest.raises(SystemExit, match=r"--profiles takes names from .*\(unknown: lidar9\)"):
+        parse_profiles("mlx,lidar9")
+
+
 def test_infer_writes_one_frame_per_input_frame(short_clip, tmp_path):
     from model.bvh import read_bvh
     from model.cvae import MovinCVAE
