@@ -34,6 +34,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
+from calibration.calibrator import resolve_profile
 from calibration.errors import CalibrationError
 from server import ingest, stream, validation
 from server.auth import authorize_websocket, require_token
@@ -230,7 +231,9 @@ class GroundRequest(BaseModel):
 class BackgroundRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     frames: int = Field(20, ge=1, le=400, description="How many of the next frames to capture.")
-    kind: Literal["beam", "voxel"] = "beam"
+    kind: Literal["auto", "beam", "voxel", "spherical"] = Field(
+        "auto", description="Background model: auto picks the per-beam one for the ML-X grid, spherical bins "
+                            "for any other pattern (docs/server.md, Calibration).")
     ground: bool = Field(False, description="Also estimate the ground from the same frames.")
     wait: bool = Field(True, description="Answer when the capture is done (up to timeout_s).")
     timeout_s: float = Field(30.0, ge=0.0, le=120.0)
@@ -429,7 +432,7 @@ def _api(server: Server) -> APIRouter:
         _busy_guard(session)
         params = request.model_dump(exclude={"frames"})
         calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
-                                              ground=True, background=False, **params)
+                                              ground=True, background=False, profile=session.profile, **params)
         session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
 
@@ -489,7 +492,14 @@ def _websockets(app: FastAPI, server: Server) -> None:
             await ingest.send_error(websocket, f"sensor name {sensor!r} does not match {SENSOR_NAME}")
             await websocket.close(code=1008)
             return
-        await ingest.run_ingest(websocket, server, sensor)
+        profile = websocket.query_params.get("profile")
+        try:
+            resolve_profile(profile)
+        except CalibrationError as e:
+            await ingest.send_error(websocket, f"query parameter 'profile': {e}")
+            await websocket.close(code=1008)
+            return
+        await ingest.run_ingest(websocket, server, sensor, profile=profile)
 
     @app.websocket("/ws/pose/{sensor}")
     async def pose(websocket: WebSocket, sensor: str) -> None:

@@ -71,8 +71,9 @@ async def send_error(websocket: WebSocket, message: str, **extra: Any) -> None:
         await websocket.send_text(error_message(message, **extra))
 
 
-async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
-    """Serve one accepted ingest connection until it closes."""
+async def run_ingest(websocket: WebSocket, server: Any, sensor: str, *, profile: str | None = None) -> None:
+    """Serve one accepted ingest connection until it closes. ``profile``: the ``sim.profiles`` name
+    the driver said its sensor is (validated by the caller), or None; the session keeps it."""
     settings = server.settings
     try:
         session = await server.open_for_ingest(sensor)
@@ -87,6 +88,7 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str) -> None:
         return
     owner = object()
     session.source, session.ingest_owner = "websocket", owner
+    session.profile = profile
     server.client_opened(sensor, "ingest")
     bucket = TokenBucket(settings.max_ingest_hz, settings.ingest_burst)
     json_budget = TokenBucket(settings.json_bytes_per_s, max(settings.json_bytes_per_s, settings.max_json_bytes))

@@ -158,6 +158,7 @@ class Session:
         self._last_job: CaptureJob | None = None
         self._thread: threading.Thread | None = None
         self.source: str | None = None  # "websocket", "sim:...", ...: who feeds frames
+        self.profile: str | None = None  # the sim.profiles name its feeder gave (None: read off the frames)
         self.ingest_owner: object | None = None
         self.frames_in = 0
         self.frames_rejected = 0  # refused at ingest: malformed or over the rate limit
@@ -273,7 +274,8 @@ class Session:
     def _fit_job(self, job: CaptureJob) -> None:
         try:
             calibration = self.calibrator.fit(self.sensor, job.captured, base=self.tracker.calibration,
-                                              ground=job.ground, background=job.background, **job.params)
+                                              ground=job.ground, background=job.background,
+                                              profile=self.profile, **job.params)
         except Exception as e:  # noqa: BLE001 - reported in the job, never kills the session
             log.warning("session %s: capture %s failed: %s", self.sensor, job.id, e)
             self._finish_job(job, "failed", str(e))
@@ -358,7 +360,7 @@ class Session:
         age = None if self.last_frame_at is None else time.time() - self.last_frame_at
         return {
             "sensor": self.sensor, "state": self.machine.state.value,
-            "calibrated": self.tracker.calibration is not None, "source": self.source,
+            "calibrated": self.tracker.calibration is not None, "source": self.source, "profile": self.profile,
             "frames_in": self.frames_in, "frames_processed": self.frames_processed,
             "frames_dropped": self.frames_dropped, "frames_rejected": self.frames_rejected,
             "poses": self.poses, "fps": round(self.fps(), 2),

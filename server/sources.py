@@ -41,7 +41,8 @@ class PacedSource:
     """Feeds ``frames()`` to a session on a thread, paced by each frame's duration."""
 
     def __init__(self, sensor: str, name: str, frames: Callable[[], Frames], *, empty_frames: int = 0,
-                 auto_calibrate: str = "if-needed", calibration: dict | None = None) -> None:
+                 auto_calibrate: str = "if-needed", calibration: dict | None = None,
+                 profile: str | None = None) -> None:
         if auto_calibrate not in ("if-needed", "always", "never"):
             raise ValueError(f"auto_calibrate must be if-needed, always or never, got {auto_calibrate!r}")
         self.sensor = sensor
@@ -49,6 +50,7 @@ class PacedSource:
         self.empty_frames = int(empty_frames)
         self.auto_calibrate = auto_calibrate
         self.calibration = calibration  # a calibration document that came with the frames (a recording's)
+        self.profile = profile  # the sim.profiles name of the frames' sensor, when known (calibration reads it)
         self._frames = frames
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -58,6 +60,7 @@ class PacedSource:
 
     def start(self, session: Any) -> None:
         session.source = self.name
+        session.profile = self.profile
         wants = self.auto_calibrate == "always" or (
             self.auto_calibrate == "if-needed" and session.calibration is None)
         if self.calibration is not None and self.auto_calibrate != "never":
@@ -99,8 +102,10 @@ class PacedSource:
             log.exception("source %s stopped", self.name)
 
 
-def replay_npz(path: str | Path, *, loop: bool = True) -> tuple[Callable[[], Frames], int]:
-    """Frames of a ``movin simulate`` session file at their recorded timing; (frames, empty_frames)."""
+def replay_npz(path: str | Path, *, loop: bool = True) -> tuple[Callable[[], Frames], int, str | None]:
+    """Frames of a ``movin simulate`` session file at their recorded timing; (frames, empty_frames,
+    the name of the sensor profile it was simulated with, None for a custom one)."""
+    from sim.profiles import PROFILES, session_profile
     from sim.session_file import SessionFile, SessionFileError
 
     try:
@@ -122,7 +127,8 @@ def replay_npz(path: str | Path, *, loop: bool = True) -> tuple[Callable[[], Fra
             if not loop:
                 return
 
-    return frames, empty
+    profile = session_profile(sf)
+    return frames, empty, profile.name if PROFILES.get(profile.name) == profile else None  # a custom grid: None
 
 
 SIM_EMPTY_FRAMES = 20  # one second of empty room before the clip: ground + background from it
@@ -156,22 +162,24 @@ def make_source(spec: str, sensor: str, *, auto_calibrate: str = "if-needed") ->
     if not arg:
         raise SourceError(f"--source {spec!r}: expected none, sim:CLIP.bvh, replay:FILE or a sensor "
                           "SOURCE (docs/sensors.md)")
+    profile = None
     if kind == "sim":
         if not Path(arg).is_file():
             raise SourceError(f"--source {spec!r}: no such BVH file {arg!r}")
         frames, empty = sim_frames(arg)
+        profile = "mlx"  # sim_frames plays the default sensor, the ML-X grid
     elif kind == "replay":
         if not Path(arg).is_file():
             raise SourceError(f"--source {spec!r}: no such file {arg!r}")
         if arg.endswith(".npz"):
-            frames, empty = replay_npz(arg)
+            frames, empty, profile = replay_npz(arg)
         else:
             frames, empty, document = _replay_recording(arg)
             return PacedSource(sensor, spec, frames, empty_frames=empty, auto_calibrate=auto_calibrate,
                                calibration=document)
     else:
         frames, empty = sensor_frames(spec)
-    return PacedSource(sensor, spec, frames, empty_frames=empty, auto_calibrate=auto_calibrate)
+    return PacedSource(sensor, spec, frames, empty_frames=empty, auto_calibrate=auto_calibrate, profile=profile)
 
 
 def sensor_frames(spec: str) -> tuple[Callable[[], Frames], int]:
