@@ -144,5 +144,5 @@ def resolve_profile(name: str | None):
     from sim.profiles import PROFILES
 
     if name not in PROFILES:
-        raise CalibrationError(f"unknown sensor profile {name!r}; known: {', '.join(PROFILES)}")
+        raise CalibrationError(f"unknown sensor profile {str(name)[:64]!r}; known: {', '.join(PROFILES)}")
     return PROFILES[name]

@@ -226,10 +226,17 @@ _SENSOR_BOUNDS = {"h_fov_deg": (1e-3, 360.0), "v_fov_deg": (1e-3, 180.0), "rows"
                   "rate_hz": (0.1, 1000.0), "max_range": (0.01, 1000.0), "min_range": (0.0, 1000.0)}
 _GROUND_BOUNDS = {"height": (-100.0, 100.0), "pitch": (-np.pi, np.pi), "roll": (-np.pi, np.pi),
                   "rms": (0.0, 100.0), "n_inliers": (0, 2**63 - 1)}
-_BACKGROUND_PARAMS = {"beam": ("margin", "slope", "spread_k", "quantile"), "voxel": ("voxel_size", "margin", "slope")}
+_BACKGROUND_PARAMS = {"beam": ("margin", "slope", "spread_k", "quantile"), "voxel": ("voxel_size", "margin", "slope"),
+                      "spherical": ("az_bin_deg", "el_bin_deg", "margin", "slope", "spread_k", "quantile",
+                                    "neighbourhood", "min_range", "room_radius", "room_slope", "room_voxel")}
 _BACKGROUND_BOUNDS = {"margin": (0.0, 10.0), "slope": (0.0, 1.0), "spread_k": (0.0, 100.0), "quantile": (0.0, 1.0),
-                      "voxel_size": (1e-4, 10.0)}
+                      "voxel_size": (1e-4, 10.0), "az_bin_deg": (0.01, 10.0), "el_bin_deg": (0.01, 10.0),
+                      "neighbourhood": (0.0, 5.0), "min_range": (0.0, 100.0), "room_radius": (0.0, 1.0),
+                      "room_slope": (0.0, 1.0), "room_voxel": (1e-3, 0.5)}
 _BEAM_ARRAY_BOUNDS = {"range": (0.0, 1e4), "spread": (0.0, 1e4), "hit_fraction": (0.0, 1.0)}
+# per bin as per beam (+inf range: a bin the empty room never sampled); the room's points within 10 km
+_ARRAY_BOUNDS = {"beam": _BEAM_ARRAY_BOUNDS,
+                 "spherical": {"range": (0.0, 1e4), "spread": (0.0, 1e4), "room_points": (-1e4, 1e4)}}
 
 
 def _check_numbers(doc) -> None:
@@ -372,6 +379,8 @@ def _background_from(value, sensor: SensorSpec, base_dir):
         raise CalibrationError(
             f"background arrays are of kind {str(arrays['kind'])!r}, the calibration says {value['kind']!r}"
         )
+    if value["kind"] == "spherical" and np.shape(arrays.get("params")) == (len(_BACKGROUND_PARAMS["spherical"]),):
+        _check_background_arrays(arrays)  # a NaN parameter cannot even build this model: name it first
     background = background_from_arrays(arrays, sensor)  # shapes and keys first, then the ranges
     _check_background_arrays(arrays)
     return background
@@ -389,7 +398,7 @@ def _check_background_arrays(arrays: dict) -> None:
         raise CalibrationError(f"calibration background params are not numeric: {e}") from e
     for name, v in zip(names, params, strict=False):
         _in_range(float(v), _BACKGROUND_BOUNDS[name], f"background.params.{name}")
-    for name, (lo, hi) in _BEAM_ARRAY_BOUNDS.items() if kind == "beam" else ():
+    for name, (lo, hi) in _ARRAY_BOUNDS.get(kind, {}).items():
         if name not in arrays:
             continue
         try:

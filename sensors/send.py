@@ -106,9 +106,11 @@ class Refused(Exception):
 class Sender:
     def __init__(self, source, url: str, sensor: str, *, token: str | None = None, max_frames: int = 0,
                  report_s: float = 5.0, print_fn: Callable[[str], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, profile: str | None = None) -> None:
         self.source = source
-        self.endpoint = ingest_url(url, sensor)
+        # the scan pattern, when known: given, or the source's own (the simulator's)
+        self.profile = profile if profile is not None else getattr(source, "profile", None)
+        self.endpoint = ingest_url(url, sensor, self.profile)
         self.sensor = sensor
         self.token = token
         self.max_frames = int(max_frames)
@@ -300,16 +302,19 @@ class Sender:
         return line
 
 
-def ingest_url(url: str, sensor: str) -> str:
-    """``ws://HOST:PORT`` (or ``http://``) -> ``ws://HOST:PORT/ws/lidar/SENSOR``."""
+def ingest_url(url: str, sensor: str, profile: str | None = None) -> str:
+    """``ws://HOST:PORT`` (or ``http://``) -> ``ws://HOST:PORT/ws/lidar/SENSOR`` (``?profile=NAME``
+    with a sensor profile: the server's calibration then knows the scan pattern)."""
     if url.startswith("http://") or url.startswith("https://"):
         url = "ws" + url[4:]
     if not url.startswith(("ws://", "wss://")):
         raise ValueError(f"--to must be ws://HOST:PORT (or wss://), got {url!r}")
     base = url.rstrip("/")
-    if "/ws/lidar/" in base:
+    if "/ws/lidar/" not in base:
+        base = f"{base}/ws/lidar/{quote(sensor, safe='')}"
+    if profile is None:
         return base
-    return f"{base}/ws/lidar/{quote(sensor, safe='')}"
+    return f"{base}{'&' if '?' in base else '?'}profile={quote(profile, safe='')}"
 
 
 def _is_recording(spec: str) -> bool:
@@ -349,6 +354,7 @@ def _recording(arg: str, name: str) -> RecordingSource:
 
 def send_parser() -> argparse.ArgumentParser:
     from sensors.registry import SCHEMES
+    from sim.profiles import PROFILES
 
     ap = argparse.ArgumentParser(
         prog="movin send", description="Stream a sensor (or a recording) to a MOVIN server's ingest.",
@@ -358,6 +364,9 @@ def send_parser() -> argparse.ArgumentParser:
     ap.add_argument("--to", required=True, help="the server, ws://HOST:PORT")
     ap.add_argument("--sensor", required=True, help="sensor name on the server (letters, digits, _ . -)")
     ap.add_argument("--token", default=None, help="the server's MOVIN_TOKEN (default: $MOVIN_TOKEN)")
+    ap.add_argument("--profile", default=None, choices=list(PROFILES), help="the sensor's scan pattern "
+                    "(sim.profiles), so the server's calibration fits a background for it (default: the "
+                    "source's own, sim: its profile; else none, and the server reads it off the frames)")
     ap.add_argument("--frames", type=int, default=0, help="stop after this many frames sent (0: until the "
                     "source ends)")
     ap.add_argument("--report", type=float, default=5.0, help="seconds between rate lines (default 5)")
@@ -385,5 +394,5 @@ def cmd_send(argv: list[str]) -> int:
         print(f"movin send: {e}", file=sys.stderr)
         return 2
     sender = Sender(source, endpoint, args.sensor, token=token, max_frames=args.frames,
-                    report_s=max(args.report, 0.1))
+                    report_s=max(args.report, 0.1), profile=args.profile)
     return sender.run()

@@ -30,6 +30,7 @@ class VirtualSource:
         except (OSError, ValueError) as e:
             raise SourceError(f"{self.name}: cannot play it ({e})") from None
         self.empty_frames = int(empty_frames)
+        self.profile = self.lidar.rig.profile.name  # what movin send tells the server (?profile=)
         self.rate_hz = float(self.lidar.rate_hz)
         self.stats = SourceStats()
         self._closed = False
