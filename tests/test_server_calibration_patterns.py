@@ -197,3 +197,40 @@ def test_bad_kinds_profiles_and_spherical_documents_are_refused(srv):
                       headers={"Content-Type": "application/json"}, timeout=30)
         assert r.status_code == 422 and named in r.json()["detail"], (name, r.text[:300])
     assert np.isfinite(np.asarray(arrays["spread"]["data"], dtype=float)).all()
+
+
+def test_a_replayed_session_says_its_profile_and_calibrates_for_it(tmp_path):
+    """``--source replay:SESSION.npz`` of a Mid-360 session: its profile goes to the session, and
+    the calibration from its empty prefix is the profile's spherical one."""
+    from server.sources import make_source
+    from sim.profiles import PROFILES
+
+    empty, people, _ = mid360()
+    frames = empty + people
+    offsets = np.concatenate([[0], np.cumsum([len(f) for f in frames])])
+    np.savez(tmp_path / "m.npz", points=np.concatenate(frames), frame_offsets=offsets,
+             timestamps=np.arange(len(frames)) / 10.0, empty_frames=len(empty),
+             sensor_profile=np.array(PROFILES["mid360"].to_json()))
+    source = make_source(f"replay:{tmp_path / 'm.npz'}", "rp")
+    assert source.profile == "mid360"
+    app = create_app(Settings(port=0, data_dir=tmp_path / "data"), estimator_factory=fake_factory(), sources=[source])
+    with ServerThread(app) as srv:
+        assert wait_until(lambda: ((sensor_info(srv, "rp") or {}).get("capture") or {}).get("status") == "done", 30)
+        assert sensor_info(srv, "rp")["profile"] == "mid360"
+        document = httpx.get(f"{srv.url}/api/sensors/rp/calibration?background=false").json()
+    assert document["background"]["kind"] == "spherical"
+    assert document["parameters"]["background"]["pattern_from"] == "profile"
+
+
+def test_movin_send_names_the_profile_on_the_ingest_url():
+    from sensors.send import Sender, ingest_url
+
+    assert ingest_url("ws://h:8000", "front", "mid360") == "ws://h:8000/ws/lidar/front?profile=mid360"
+    assert ingest_url("ws://h:8000/ws/lidar/x?token=t", "x", "d455") == "ws://h:8000/ws/lidar/x?token=t&profile=d455"
+    assert ingest_url("ws://h:8000", "front") == "ws://h:8000/ws/lidar/front"
+
+    class Source:
+        name, live, rate_hz, profile = "sim:x", False, 20.0, "mlx"
+
+    assert Sender(Source(), "ws://h:8000", "s").endpoint.endswith("/ws/lidar/s?profile=mlx")  # the source's own
+    assert Sender(Source(), "ws://h:8000", "s", profile="vlp16").endpoint.endswith("?profile=vlp16")
