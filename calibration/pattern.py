@@ -5,15 +5,19 @@ The live server (``Calibrator.fit``, ``POST .../calibration/background``) does n
 what is plugged in. A driver may say it (the ingest's ``?profile=NAME``, docs/protocol.md); when
 it does not, the frames themselves tell enough:
 
-- **spacing**: for every return, its nearest neighbour within 30 degrees of the azimuth line and
-  within 30 degrees of the elevation line (in the tangent plane, azimuth scaled by cos elevation),
-  among its ``NEIGHBOURS`` nearest returns; the medians of those two gaps are the azimuth and
-  elevation spacing. For a VLP-16 that is 0.2 degrees along a ring and 2 degrees across them; for
-  a non-repeating rosette about the spacing of its frame.
+- **spacing** of a fixed pattern: for every return, its nearest neighbour within 30 degrees of
+  the azimuth line and within 30 degrees of the elevation line (in the tangent plane, azimuth
+  scaled by cos elevation), among its ``NEIGHBOURS`` nearest returns; the medians of those two
+  gaps are the azimuth and elevation spacing (a VLP-16: 0.2 degrees along a ring, 2 across them,
+  as its profile says). A non-repeating pattern's gaps differ along and across its sweeps, so its
+  spacing is sqrt(field of view / returns a frame), the profile's definition
+  (``coverage_spacing_deg``: 1.045 degrees for the simulated Mid-360, whose profile says 1.031).
 - **repeating**: whether a frame's directions come back in the next one. A fixed pattern (a beam
   grid, rings, a depth camera's pixels) fires along the same rays every frame, so nearly every
-  return of one frame has a return of the next within a tenth of the spacing; a rosette's rarely
-  does (about 1 %).
+  return of one frame has a return of the next within a tenth of the spacing (99 % of the
+  simulated ML-X, VLP-16 and D455's, the rest dropouts); a rosette's rarely does (1 %). A real
+  spinning sensor whose columns drift from turn to turn reads as non-repeating: finer bins and
+  the 3D check against the room, which is what such a pattern needs.
 - **on the grid**: whether the returns lie on the beam centres of the calibration's
   ``SensorSpec`` (the ML-X): what the per-beam background needs.
 
@@ -191,7 +195,7 @@ def choose_background(frames, kind: str, *, spec: SensorSpec, profile: Any = Non
     """The background model of ``kind`` for these empty-room frames (each (N, 3) sensor points).
 
     kind: ``auto`` (the per-beam model when the sensor is a fixed grid matching ``spec``, spherical
-    bins otherwise), ``beam``, ``voxel`` or ``spherical``. profile: the sensor's
+    bins otherwise), ``beam`` (refused for a profile that is no grid), ``voxel`` or ``spherical``. profile: the sensor's
     ``sim.profiles.SensorProfile`` when it said which it is (the choice and the bins come from it),
     else None (they come from the frames: ``on_grid``, ``estimate_pattern``).
     """
@@ -202,6 +206,9 @@ def choose_background(frames, kind: str, *, spec: SensorSpec, profile: Any = Non
         raise CalibrationError(f"background kind {kind!r} is not one of {', '.join(BACKGROUND_KINDS)}")
     told = "profile" if profile is not None else "frames"
     if kind == "beam":
+        if profile is not None and profile.pattern != "grid":  # as calibrate_for_profile refuses it
+            raise CalibrationError(f"the per-beam background needs a fixed beam grid; sensor profile "
+                                   f"{profile.name!r} is a {profile.pattern} pattern (use kind auto or spherical)")
         return BackgroundChoice(BeamBackground(spec), None, {"requested": kind, "kind": "beam"})
     if kind == "voxel":
         return BackgroundChoice(VoxelBackground(), None, {"requested": kind, "kind": "voxel"})

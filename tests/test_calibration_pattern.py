@@ -130,6 +130,9 @@ def test_bad_kinds_and_profiles_are_refused(tmp_path):
         resolve_profile("x" * 10_000)
     assert len(str(error.value)) < 200  # the name is not echoed whole
     assert resolve_profile(None) is None and resolve_profile("d455") is PROFILES["d455"]
+    with pytest.raises(CalibrationError, match="per-beam background needs a fixed beam grid; sensor profile 'vlp16'"):
+        Calibrator(tmp_path).fit("x", _frames("vlp16", 1), ground=False, base=Calibrator(tmp_path).fit(
+            "x", _frames("mlx", 1)), background=True, kind="beam", profile="vlp16")
     with pytest.raises(CalibrationError, match="too few to measure"):
         frame_spacing_deg(_points(np.arange(5.0), np.zeros(5)))
     with pytest.raises(CalibrationError, match="no neighbours along both"):
