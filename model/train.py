@@ -358,6 +358,7 @@ def train(tcfg: TrainConfig) -> Path:
     )
     t_start = time.time()
     running: dict[str, float] = {}
+    n_running = 0
     step = start
 
     def checkpoint() -> None:
@@ -381,10 +382,11 @@ def train(tcfg: TrainConfig) -> Path:
         step += 1
         for k, v in {"loss": float(loss.detach()), **logs}.items():
             running[k] = running.get(k, 0.0) + v
+        n_running += 1
         if step % tcfg.log_every == 0 or step == tcfg.steps:
-            n = tcfg.log_every if step % tcfg.log_every == 0 else step % tcfg.log_every
-            entry = {"step": step, **{k: v / n for k, v in running.items()}, "p_own": p_own}
-            running = {}
+            # the mean over the steps since the last line (fewer than log_every after a resume)
+            entry = {"step": step, **{k: v / n_running for k, v in running.items()}, "p_own": p_own}
+            running, n_running = {}, 0
             elapsed = time.time() - t_start
             rate = (step - start) / max(elapsed, 1e-9)
             entry["samples_per_s"] = rate * tcfg.batch * tcfg.rollout
