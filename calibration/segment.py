@@ -15,6 +15,13 @@ For each frame (N returns in the sensor frame):
 7. the paper's fixed input: 256 points, a seeded random subset above 256, zero padding below, with
    a validity mask, world coordinates.
 
+A frame of more than ``max_returns`` returns (a depth camera, a 64-128 ring LiDAR) is thinned
+first (``calibration.thinning``): steps 1-6 run on every k-th return, and when that leaves the
+person fewer than ``n_points`` returns, the returns in the vertical wedge of directions that holds
+the person are examined too (at most ``roi_returns``), and those nearer than the room, above the
+floor and inside the person's box grown by ``roi_pad`` join the person. ``examined`` says which
+returns were looked at; the others are neither person nor background (their world rows are NaN).
+
 Without a background model every finite return is a candidate (slower: clustering then runs on up
 to ``max_cluster_points`` random returns and the rest take their nearest neighbour's label).
 """
@@ -29,8 +36,14 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from calibration.errors import CalibrationError
+from calibration.thinning import in_wedge, stride, wedge_normals
 
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
+
+# A frame this many times max_returns or larger is taken to come in ray order (see _in_wedge); a
+# smaller one (a Mid-360's 20,000 returns, in firing order) has every return tested for the wedge.
+ORDERED_ABOVE = 4
 
 
 @dataclass(frozen=True)
@@ -51,6 +64,10 @@ class SegmentConfig:
     cluster_voxel: float = 0.05  # m: DBSCAN runs on one point per voxel (0: on every point)
     max_reps: int = 250  # voxels: above this the voxel grows (see Segmenter._cluster)
     max_cluster_points: int = 4000
+    max_returns: int = 8000  # a larger frame is thinned to every k-th return (0: never thinned)
+    roi_returns: int = 4000  # at most this many more, around a person the coarse pass left thin
+    roi_pad: float = 0.2  # m: the person's box and wedge grow by this for those
+    regrow_radius: float = 0.0  # m: returns this near the person join it (0: off; see Segmenter._regrow)
     seed: int = 0
 
     @classmethod
@@ -82,14 +99,18 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
     "max_width": (0.1, 10.0), "max_jump": (0.01, 10.0), "lost_after": (0, 100000), "merge_gap": (0.0, 5.0),
     "nb_neighbors": (0, 1000), "std_ratio": (0.1, 100.0), "cluster_voxel": (0.0, 1.0),
     "max_reps": (1, 1000000), "max_cluster_points": (1, 10000000), "seed": (0, 2**63 - 1),
+    "max_returns": (0, 100000000), "roi_returns": (0, 100000000), "roi_pad": (0.0, 2.0),
+    "regrow_radius": (0.0, 1.0),
 }
 
 
 @dataclass(frozen=True, eq=False)  # holds arrays: compare fields, not objects
 class Segmentation:
     """One frame's result. ``world_points`` (N, 3) all input returns in the world (NaN rows stay
-    NaN), ``foreground`` (N,) the person's returns, ``sampled`` (n_points, 3) world, ``valid``
-    (n_points,), ``found`` whether a person was found and ``reason`` why not (or "ok")."""
+    NaN, and so do the rows a thinned frame did not examine), ``foreground`` (N,) the person's
+    returns, ``sampled`` (n_points, 3) world, ``valid`` (n_points,), ``found`` whether a person was
+    found and ``reason`` why not (or "ok"); ``examined`` (N,) bool the returns a thinned frame
+    looked at (None: all of them)."""
 
     world_points: np.ndarray
     foreground: np.ndarray
@@ -100,6 +121,7 @@ class Segmentation:
     n_invalid: int = 0  # dropped NaN/inf/zero rows
     n_candidates: int = 0  # returns left after background and floor removal
     centroid: np.ndarray | None = None  # (3,) world, of the person
+    examined: np.ndarray | None = None  # (N,) bool; None when the frame was not thinned
 
 
 class Segmenter:
@@ -120,11 +142,13 @@ class Segmenter:
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.config.seed)
         self._last_centroid: np.ndarray | None = None  # (2,) world x, z
+        self._s_wedge: np.ndarray | None = None  # (2, 3) sensor-frame normals of the wedge around the person
         self._frames_since_seen = 0
 
     # ---------------------------------------------------------------------------------------
 
-    def _empty(self, n: int, world_points, reason: str, n_invalid: int = 0, n_candidates: int = 0):
+    def _empty(self, n: int, world_points, reason: str, n_invalid: int = 0, n_candidates: int = 0,
+               examined: np.ndarray | None = None):
         self._frames_since_seen += 1
         return Segmentation(
             world_points=world_points,
@@ -135,7 +159,28 @@ class Segmenter:
             reason=reason,
             n_invalid=n_invalid,
             n_candidates=n_candidates,
+            examined=examined,
         )
+
+    def _candidates(self, s_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(world points (M, 3), valid (M,), candidate (M,)) of returns ``s_points`` (M, 3): valid
+        are the finite, non-zero rows; candidates the valid ones nearer than the room and above
+        the floor."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            world_points = s_points @ self._R + self._t  # (M, 3)
+            r2 = np.einsum("ij,ij->i", s_points, s_points)  # (M,) non-finite iff a coordinate is
+        ok = np.isfinite(r2) & (r2 > 0)
+        background = self.calibration.background
+        if background is None:
+            candidate = ok.copy()
+        elif ok.all():
+            candidate = background.foreground_mask(s_points)
+        else:
+            candidate = np.zeros(len(s_points), dtype=bool)
+            candidate[ok] = background.foreground_mask(s_points[ok])
+        if self._has_floor:
+            candidate &= world_points[:, 1] > self.config.floor_clearance
+        return world_points, ok, candidate
 
     def apply(self, s_points) -> Segmentation:
         """Segment one frame of returns ``s_points`` (N, 3) in the sensor frame."""
@@ -145,40 +190,56 @@ class Segmenter:
         if s_points.ndim != 2 or s_points.shape[1] != 3:
             raise CalibrationError(f"frame has shape {s_points.shape}, expected (N, 3) points")
         n = len(s_points)
-        with np.errstate(invalid="ignore", over="ignore"):
-            world_points = s_points @ self._R + self._t  # (N, 3)
-            r2 = np.einsum("ij,ij->i", s_points, s_points)  # (N,) non-finite iff a coordinate is
-        ok = np.isfinite(r2) & (r2 > 0)
-        n_invalid = int(n - ok.sum())
+        k = stride(n, self.config.max_returns)
+        examined = None
+        tracked = False
+        if k == 1:
+            world_points, ok, candidate = self._candidates(s_points)
+            index = np.flatnonzero(candidate)
+            pool = [np.flatnonzero(ok)]  # the valid returns looked at (for regrow)
+        else:  # a dense frame: every k-th return, and around where the person was (calibration.thinning)
+            look, s_look = np.arange(0, n, k), s_points[::k]
+            if self._s_wedge is not None and self._frames_since_seen < self.config.lost_after:
+                fine = self._in_wedge(s_points, k, self._s_wedge)
+                look, s_look = np.concatenate([look, fine]), np.concatenate([s_look, s_points[fine]])
+                tracked = True
+            w_look, ok, candidate = self._candidates(s_look)
+            world_points = np.full((n, 3), np.nan, dtype=np.float32)
+            world_points[look] = w_look
+            examined = np.zeros(n, dtype=bool)
+            examined[look] = True
+            index = look[candidate]
+            pool = [look[ok]]
+        n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
-        if n_invalid == n:
-            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid)
-
-        background = self.calibration.background
-        if background is None:
-            candidate = ok
-        else:
-            if n_invalid:
-                candidate = np.zeros(n, dtype=bool)
-                candidate[ok] = background.foreground_mask(s_points[ok])
-            else:
-                candidate = background.foreground_mask(s_points)
-        if self._has_floor:
-            candidate &= world_points[:, 1] > self.config.floor_clearance
-        index = np.flatnonzero(candidate)
+        if n_invalid == len(ok):
+            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid, examined=examined)
         if len(index) == 0:
-            return self._empty(n, world_points, f"only background{dropped}", n_invalid)
+            return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=examined)
 
         n_candidates = len(index)
         person = self._choose_person(world_points[index])
         if person is None:
             return self._empty(
                 n, world_points, f"no plausible person among {len(index)} foreground returns{dropped}",
-                n_invalid, len(index),
+                n_invalid, len(index), examined=examined,
             )
         index = index[person]
+        if k > 1:
+            c = self.config
+            g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
+            if not tracked and g_normals is not None and len(index) < c.n_points and c.roi_returns > 0:
+                index, fine = self._around_person(s_points, k, index, world_points, examined, g_normals @ self._R.T)
+                pool.append(fine)
+                g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
+            self._s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
         foreground = np.zeros(n, dtype=bool)
         foreground[index] = True
+        if self.config.regrow_radius > 0:
+            pool = np.concatenate(pool) if len(pool) > 1 else pool[0]
+            grown = self._regrow(world_points, index, pool[~foreground[pool]])
+            foreground[grown] = True
+            index = np.concatenate([index, grown])
         g_person = world_points[index]
         centroid = g_person.mean(axis=0)
         self._last_centroid = centroid[[0, 2]]
@@ -196,8 +257,76 @@ class Segmenter:
         return Segmentation(
             world_points=world_points, foreground=foreground, sampled=sampled, valid=valid,
             found=True, reason=f"ok{dropped}", n_invalid=n_invalid, n_candidates=n_candidates,
-            centroid=centroid,
+            centroid=centroid, examined=examined,
         )
+
+    def _in_wedge(self, s_points: np.ndarray, k: int, s_normals: np.ndarray) -> np.ndarray:
+        """Frame indices of returns in the wedge ``s_normals`` (2, 3, sensor frame) that the
+        stride ``k`` does not take: at most ``roi_returns``, evenly spaced.
+
+        A frame of up to ``ORDERED_ABOVE`` x ``max_returns`` returns has every return tested (two
+        dot products each). A larger one has the test run on the stride's returns, and then on the
+        k - 1 returns after each one in the wedge and after the one before it: in a frame sent in
+        ray order (ring by ring, image row by row, as the drivers of such dense sensors send
+        them) the wedge's returns lie between those. Either way at most twice the budget of them
+        is gathered and tested.
+        """
+        n = len(s_points)
+        if n <= ORDERED_ABOVE * self.config.max_returns:
+            fine = np.flatnonzero(in_wedge(s_points, s_normals))
+            fine = fine[fine % k != 0]
+            return fine[:: stride(len(fine), self.config.roi_returns)]
+        members = np.flatnonzero(in_wedge(s_points[::k], s_normals))
+        if not len(members):
+            return members
+        cells = np.union1d(members, members - 1)
+        fine = (cells[cells >= 0, None] * k + np.arange(1, k)).ravel()  # (C * (k - 1),)
+        fine = fine[fine < n]
+        fine = fine[:: stride(len(fine), 2 * self.config.roi_returns)]
+        fine = fine[in_wedge(s_points[fine], s_normals)]
+        return fine[:: stride(len(fine), self.config.roi_returns)]
+
+    def _around_person(self, s_points: np.ndarray, k: int, index: np.ndarray, world_points: np.ndarray,
+                       examined: np.ndarray, s_normals: np.ndarray) -> np.ndarray:
+        """The person's frame indices ``index``, found at stride ``k`` alone, grown by the returns
+        of the wedge ``s_normals`` that holds them (``_in_wedge``): the candidates among them
+        inside the person's box grown by ``roi_pad``. Fills their rows of ``world_points`` (N, 3)
+        and ``examined`` (N,)."""
+        c = self.config
+        fine = self._in_wedge(s_points, k, s_normals)
+        if not len(fine):
+            return index, fine
+        g_person = world_points[index]
+        w_fine, ok, candidate = self._candidates(s_points[fine])
+        world_points[fine] = w_fine
+        examined[fine] = True
+        lo, hi = g_person.min(axis=0) - c.roi_pad, g_person.max(axis=0) + c.roi_pad
+        with np.errstate(invalid="ignore"):
+            candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
+        return np.concatenate([index, fine[candidate]]), fine[ok]
+
+    def _regrow(self, world_points: np.ndarray, index: np.ndarray, pool: np.ndarray) -> np.ndarray:
+        """Frame indices among ``pool`` (valid returns looked at, not the person's) within
+        ``regrow_radius`` of the person's returns ``index`` and above the floor: the lower legs a
+        noisy depth camera puts within its background margin of the floor behind them, and
+        returns the clustering cut off. Twice, so a second ring of returns can join the first."""
+        c = self.config
+        r = c.regrow_radius
+        person, grown = world_points[index], []
+        w = world_points[pool]
+        lo, hi = person.min(axis=0) - r, person.max(axis=0) + r
+        keep = ((w >= lo) & (w <= hi)).all(axis=1)
+        if self._has_floor:
+            keep &= w[:, 1] > c.floor_clearance
+        pool, w = pool[keep], w[keep]
+        for _ in range(2):
+            if not len(pool) or not len(person):
+                break
+            distance, _ = cKDTree(person).query(w, k=1, distance_upper_bound=r)
+            near = distance <= r
+            grown.append(pool[near])
+            person, pool, w = w[near], pool[~near], w[~near]
+        return np.concatenate(grown) if grown else pool[:0]
 
     # ---------------------------------------------------------------------------------------
 

@@ -376,21 +376,30 @@ def ground_for_profile(frames, profile, **ground_params):
 
 DEFAULT_EPS = 0.15  # calibration.segment.SegmentConfig.eps, m
 SPARSE_DEG = 0.9  # a pattern whose rays are farther apart than this (degrees) is sparse
+NOISY_AT_4M = 0.04  # m: a pattern whose range noise at 4 m is above this regrows the person
 
 
 def segment_parameters(profile) -> dict:
-    """Segmentation parameters a sparse pattern needs beyond the defaults (tuned on the ML-X's
-    0.63 degree grid), else none.
+    """Segmentation parameters a pattern needs beyond the defaults (tuned on the ML-X's 0.63
+    degree grid), else none.
 
     Sparse (rays more than 0.9 degrees apart: a VLP-16's 2 degree rings, a Mid-360's 1 degree
     frame): DBSCAN's neighbourhood grows to 3 ray spacings at 5 m (at most 30 cm; with 15 cm the
     person falls apart ring by ring), and a cluster of 8 returns may be a person (a Mid-360 sees
     40-70 returns on a person 4.5 m away, so an arm is a handful).
+
+    Noisy (range noise above ``NOISY_AT_4M`` at 4 m: the D455's 2 %): the returns within
+    ``regrow_radius`` = that noise of the person join it (``Segmenter._regrow``): the background
+    margin, two noise widths, hides the lower legs against the floor behind them.
     """
+    params: dict = {}
     spacing = max(profile.angular_spacing_deg())
-    if spacing <= SPARSE_DEG:
-        return {}
-    return {"eps": float(np.clip(3.0 * 5.0 * np.radians(spacing), DEFAULT_EPS, 0.3)), "min_cluster_points": 8}
+    if spacing > SPARSE_DEG:
+        params.update(eps=float(np.clip(3.0 * 5.0 * np.radians(spacing), DEFAULT_EPS, 0.3)), min_cluster_points=8)
+    noise = float(profile.range_noise_std(4.0))
+    if noise > NOISY_AT_4M:
+        params["regrow_radius"] = round(min(noise, 0.1), 3)
+    return params
 
 
 def segment_eps(profile) -> float:

@@ -1,0 +1,84 @@
+"""Bounded work per frame: which returns of a dense frame the segmenter examines (issue 16).
+
+The network takes 256 points of the person whatever the sensor, so a denser sensor must not cost
+more per frame. A depth camera's frame is 70,000-130,000 returns and a 128-ring LiDAR's 115,000;
+the world transform and the background test of every one of them cost 5-10 ms on one core, where
+the ML-X's 10,600 cost about 1. So a frame of more than ``max_returns`` returns is examined in two
+passes, both deterministic and spatially even:
+
+1. **coarse**: every k-th return, ``k = ceil(N / max_returns)`` (``stride``). Frames come in ray
+   order (a fixed pattern's drivers send rows or rings in turn; a rosette its firing order), so a
+   stride over the array is a stride over the rays: every ring or image row, every k-th column.
+   The background test, the floor cut and the clustering run on these only, and find the person.
+2. **around the person** (``wedge_normals``, ``in_wedge``): when the coarse person has fewer than
+   the network's 256 points (a 360-degree sensor spends nearly all its rays on the room; a
+   QT128 at k = 15 leaves 20-40 returns on a person), the returns inside the vertical wedge of
+   directions from the sensor that holds the person (world-vertical, so it is two half-space
+   tests, two dot products a return, no trigonometry) are examined too, every k2-th of them
+   (at most ``roi_returns``). The ones nearer than the room, above the floor and inside the
+   person's box (grown by ``roi_pad``) join the person.
+
+So at most ``max_returns + roi_returns`` returns reach the transform and the background test,
+and all N only two dot products. Returns the segmenter did not examine are in neither the person
+nor the background: ``Segmentation.examined`` lists the ones it did, and precision and recall are
+counted over those (docs/sensor-profiles.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def stride(n: int, max_returns: int) -> int:
+    """The coarse stride k for a frame of ``n`` returns: 1 (every return) when ``max_returns`` is 0
+    or the frame is no larger; else the smallest k with ceil(n / k) <= max_returns."""
+    if max_returns <= 0 or n <= max_returns:
+        return 1
+    return -(-n // max_returns)
+
+
+def wedge_normals(g_points: np.ndarray, g_origin: np.ndarray, pad: float) -> np.ndarray | None:
+    """The two world-horizontal normals (2, 3) of the vertical wedge, apex at the sensor
+    ``g_origin`` (3,), that holds every world point of ``g_points`` (M, 3) with ``pad`` metres to
+    spare on either side; None when the points surround the sensor (no wedge under 180 degrees).
+
+    A point w is inside when ``normals @ (w - g_origin) >= 0`` for both rows (``in_wedge``).
+    """
+    d = g_points[:, [0, 2]].astype(np.float64) - np.asarray(g_origin, dtype=np.float64)[[0, 2]]  # (M, 2) x, z
+    reach = np.hypot(d[:, 0], d[:, 1])
+    if not len(d) or reach.min() <= pad:
+        return None
+    centre = np.arctan2(d[:, 1].mean(), d[:, 0].mean())
+    rel = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - centre)))  # (M,) in (-pi, pi]
+    margin = np.arcsin(np.clip(pad / reach, 0.0, 1.0))  # (M,) the pad seen from the sensor
+    a1, a2 = centre + float((rel - margin).min()), centre + float((rel + margin).max())
+    if a2 - a1 >= np.pi:
+        return None
+    # In the x-z plane u is counter-clockwise of direction a1 when cross(d(a1), u) >= 0, and
+    # clockwise of a2 when cross(u, d(a2)) >= 0; cross(a, b) = a_x b_z - a_z b_x.
+    return np.array([[-np.sin(a1), 0.0, np.cos(a1)], [np.sin(a2), 0.0, -np.cos(a2)]])
+
+
+def in_wedge(s_points: np.ndarray, s_normals: np.ndarray) -> np.ndarray:
+    """(N,) bool: returns ``s_points`` (N, 3, sensor frame) inside the wedge whose normals
+    ``s_normals`` (2, 3) are in the sensor frame too (the wedge's apex is the sensor). Two
+    matrix-vector products; NaN rows are outside."""
+    p = np.asarray(s_points, dtype=np.float32)
+    n = np.asarray(s_normals, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        return (p @ n[0] >= 0) & (p @ n[1] >= 0)
+
+
+def in_wedge_naive(s_points: np.ndarray, R_world_sensor: np.ndarray, g_points: np.ndarray,
+                   g_origin: np.ndarray, pad: float) -> np.ndarray:
+    """The tests' reference for ``wedge_normals`` + ``in_wedge``: each return's world azimuth
+    about the sensor against the padded azimuths of the points, in float64, one step at a time."""
+    w = np.asarray(s_points, dtype=np.float64) @ np.asarray(R_world_sensor, dtype=np.float64).T  # (N, 3) w - origin
+    d = g_points[:, [0, 2]].astype(np.float64) - np.asarray(g_origin, dtype=np.float64)[[0, 2]]
+    centre = np.arctan2(d[:, 1].mean(), d[:, 0].mean())
+    rel = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - centre)))
+    margin = np.arcsin(np.clip(pad / np.hypot(d[:, 0], d[:, 1]), 0.0, 1.0))
+    lo, hi = float((rel - margin).min()), float((rel + margin).max())
+    with np.errstate(invalid="ignore"):
+        az = np.angle(np.exp(1j * (np.arctan2(w[:, 2], w[:, 0]) - centre)))
+        return np.isfinite(w).all(axis=1) & (az >= lo) & (az <= hi)
