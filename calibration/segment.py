@@ -237,7 +237,7 @@ class Segmenter:
         foreground[index] = True
         if self.config.regrow_radius > 0:
             pool = np.concatenate(pool) if len(pool) > 1 else pool[0]
-            grown = self._regrow(world_points, index, pool[~foreground[pool]])
+            grown = self._regrow(world_points, index, pool, foreground)
             foreground[grown] = True
             index = np.concatenate([index, grown])
         g_person = world_points[index]
@@ -305,20 +305,23 @@ class Segmenter:
             candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
         return np.concatenate([index, fine[candidate]]), fine[ok]
 
-    def _regrow(self, world_points: np.ndarray, index: np.ndarray, pool: np.ndarray) -> np.ndarray:
-        """Frame indices among ``pool`` (valid returns looked at, not the person's) within
+    def _regrow(self, world_points: np.ndarray, index: np.ndarray, pool: np.ndarray,
+                foreground: np.ndarray) -> np.ndarray:
+        """Frame indices among ``pool`` (valid returns looked at) not yet ``foreground`` within
         ``regrow_radius`` of the person's returns ``index`` and above the floor: the lower legs a
         noisy depth camera puts within its background margin of the floor behind them, and
         returns the clustering cut off. Twice, so a second ring of returns can join the first."""
         c = self.config
         r = c.regrow_radius
         person, grown = world_points[index], []
-        w = world_points[pool]
+        w = world_points[pool].T  # (3, P): one row a coordinate, compared a row at a time
         lo, hi = person.min(axis=0) - r, person.max(axis=0) + r
-        keep = ((w >= lo) & (w <= hi)).all(axis=1)
         if self._has_floor:
-            keep &= w[:, 1] > c.floor_clearance
-        pool, w = pool[keep], w[keep]
+            lo[1] = max(lo[1], c.floor_clearance)
+        keep = (w[0] >= lo[0]) & (w[0] <= hi[0]) & (w[2] >= lo[2]) & (w[2] <= hi[2]) & (w[1] > lo[1]) & (w[1] <= hi[1])
+        pool = pool[keep]
+        pool = pool[~foreground[pool]]
+        w = world_points[pool]
         for _ in range(2):
             if not len(pool) or not len(person):
                 break
