@@ -14,7 +14,10 @@ beside the performer's area (0-0.3 m past arm's reach), in view and at the perfo
 Per session, the ground is estimated twice: from the empty frames, and from the first 5 frames
 with the performer standing in view (the calibration then used for segmentation); the background
 model is fitted on the empty frames. Errors are against the simulator's mount (its
-``T_world_sensor`` and ``floor_y``). Foreground precision and recall are pooled over the frames
+``T_world_sensor`` and ``floor_y``). Foreground precision and recall are counted over the
+returns the segmenter examined (all of them, unless a dense frame was thinned:
+``calibration.thinning``; ``person_points`` is then the examined returns on the person a frame,
+``person_points_all`` all of them) and pooled over the frames
 where the performer (the median horizontal range of the true person returns) is 2-5 m away;
 person detections in the empty frames are counted separately.
 
@@ -151,7 +154,7 @@ def evaluate_session(
     calibration = calibrate_for_profile(frames[:empty], profile, background=background)
     calibration = calibration.with_ground(ground_person)
     segmenter = Segmenter(calibration)
-    tp = fp = fn = 0
+    tp = fp = fn = truth_all = 0
     in_range = found = empty_detections = 0
     times, cpu = [], []
     for i, (frame, fg) in enumerate(zip(frames, truth_frames, strict=True)):
@@ -169,13 +172,17 @@ def evaluate_session(
             continue
         in_range += 1
         found += int(result.found)
+        truth_all += int(fg.sum())
+        if result.examined is not None:  # a thinned frame: scored over the returns it examined
+            fg = fg & result.examined_mask()
         tp += int((result.foreground & fg).sum())
         fp += int((result.foreground & ~fg).sum())
         fn += int((~result.foreground & fg).sum())
     row.update(
         frames_2_5m=in_range, found_2_5m=found, tp=tp, fp=fp, fn=fn,
         precision=tp / max(tp + fp, 1), recall=tp / max(tp + fn, 1),
-        person_points=(tp + fn) / max(in_range, 1),
+        person_points=(tp + fn) / max(in_range, 1),  # examined (all of them when not thinned)
+        person_points_all=truth_all / max(in_range, 1),
         empty_detections=empty_detections,
         ms_p50=float(np.percentile(times, 50) * 1e3), ms_p99=float(np.percentile(times, 99) * 1e3),
         cpu_ms_p50=float(np.percentile(cpu, 50) * 1e3), cpu_ms_p99=float(np.percentile(cpu, 99) * 1e3),
@@ -200,6 +207,10 @@ def summarise(rows: list[dict]) -> dict:
         "precision_min": min(r["precision"] for r in ok if r["frames_2_5m"]),
         "recall_min": min(r["recall"] for r in ok if r["frames_2_5m"]),
         "frames_2_5m": sum(r["frames_2_5m"] for r in ok),
+        "person_points": sum(r["person_points"] * r["frames_2_5m"] for r in ok) / max(
+            sum(r["frames_2_5m"] for r in ok), 1),
+        "person_points_all": sum(r["person_points_all"] * r["frames_2_5m"] for r in ok) / max(
+            sum(r["frames_2_5m"] for r in ok), 1),
         "found_2_5m": sum(r["found_2_5m"] for r in ok),
         "empty_detections": sum(r["empty_detections"] for r in ok),
         "ms_p50_median": float(np.median([r["ms_p50"] for r in ok])),
@@ -244,6 +255,7 @@ def format_table(rows: list[dict], summary: dict) -> str:
         f"recall {s['recall'] * 100:.2f}% (worst {s['recall_min'] * 100:.2f}%) over {s['frames_2_5m']} frames, "
         f"person found in {s['found_2_5m']}; targets >= {TARGETS['precision'] * 100:.0f}% / "
         f"{TARGETS['recall'] * 100:.0f}%",
+        f"returns on the person a frame at 2-5 m: {s['person_points']:.0f} examined of {s['person_points_all']:.0f}",
         f"false person detections in empty frames: {s['empty_detections']}",
         f"apply, wall clock: {s['ms_p50_median']:.2f} ms/frame (median of session medians), worst session p99 "
         f"{s['ms_p99_max']:.2f} ms; CPU time: {s['cpu_ms_p50_median']:.2f} ms, worst p99 {s['cpu_ms_p99_max']:.2f} ms",

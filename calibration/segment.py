@@ -107,10 +107,14 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
 @dataclass(frozen=True, eq=False)  # holds arrays: compare fields, not objects
 class Segmentation:
     """One frame's result. ``world_points`` (N, 3) all input returns in the world (NaN rows stay
-    NaN, and so do the rows a thinned frame did not examine), ``foreground`` (N,) the person's
-    returns, ``sampled`` (n_points, 3) world, ``valid`` (n_points,), ``found`` whether a person was
-    found and ``reason`` why not (or "ok"); ``examined`` (N,) bool the returns a thinned frame
-    looked at (None: all of them)."""
+    NaN), ``foreground`` (N,) the person's returns, ``sampled`` (n_points, 3) world, ``valid``
+    (n_points,), ``found`` whether a person was found and ``reason`` why not (or "ok").
+
+    A thinned frame (more than ``max_returns`` returns) has ``examined`` (M,) int64, the frame
+    indices of the M returns it looked at (the stride's, then the wedge's), and ``world_points``
+    (M, 3) holds those only, row i return ``examined[i]`` (a world copy of every return would cost
+    more than the segmentation; ``person_world()`` works either way). ``foreground`` stays (N,).
+    """
 
     world_points: np.ndarray
     foreground: np.ndarray
@@ -121,7 +125,23 @@ class Segmentation:
     n_invalid: int = 0  # dropped NaN/inf/zero rows
     n_candidates: int = 0  # returns left after background and floor removal
     centroid: np.ndarray | None = None  # (3,) world, of the person
-    examined: np.ndarray | None = None  # (N,) bool; None when the frame was not thinned
+    examined: np.ndarray | None = None  # (M,) int64 frame indices; None when the frame was not thinned
+
+    def examined_mask(self) -> np.ndarray:
+        """(N,) bool: the returns looked at (all of them when the frame was not thinned)."""
+        if self.examined is None:
+            return np.ones(len(self.foreground), dtype=bool)
+        mask = np.zeros(len(self.foreground), dtype=bool)
+        mask[self.examined] = True
+        return mask
+
+    def person_world(self) -> np.ndarray:
+        """(P, 3) world points of the person's returns, in frame order."""
+        if self.examined is None:
+            return self.world_points[self.foreground]
+        order = np.argsort(self.examined, kind="stable")
+        rows = order[self.foreground[self.examined[order]]]
+        return self.world_points[rows]
 
 
 class Segmenter:
@@ -167,7 +187,8 @@ class Segmenter:
         are the finite, non-zero rows; candidates the valid ones nearer than the room and above
         the floor."""
         with np.errstate(invalid="ignore", over="ignore"):
-            world_points = s_points @ self._R + self._t  # (M, 3)
+            # (R (3, M)).T: numpy's (M, 3) @ (3, 3) takes a path several times slower
+            world_points = (self._R.T @ s_points.T).T + self._t  # (M, 3)
             r2 = np.einsum("ij,ij->i", s_points, s_points)  # (M,) non-finite iff a coordinate is
         ok = np.isfinite(r2) & (r2 > 0)
         background = self.calibration.background
@@ -189,66 +210,63 @@ class Segmenter:
             return self._empty(0, np.zeros((0, 3), np.float32), "empty frame")
         if s_points.ndim != 2 or s_points.shape[1] != 3:
             raise CalibrationError(f"frame has shape {s_points.shape}, expected (N, 3) points")
+        c = self.config
         n = len(s_points)
-        k = stride(n, self.config.max_returns)
-        examined = None
+        k = stride(n, c.max_returns)
+        look = None  # frame index of each examined return (None: return i is row i)
         tracked = False
         if k == 1:
             world_points, ok, candidate = self._candidates(s_points)
-            index = np.flatnonzero(candidate)
-            pool = [np.flatnonzero(ok)]  # the valid returns looked at (for regrow)
         else:  # a dense frame: every k-th return, and around where the person was (calibration.thinning)
             look, s_look = np.arange(0, n, k), s_points[::k]
-            if self._s_wedge is not None and self._frames_since_seen < self.config.lost_after:
+            if self._s_wedge is not None and self._frames_since_seen < c.lost_after:
                 fine = self._in_wedge(s_points, k, self._s_wedge)
                 look, s_look = np.concatenate([look, fine]), np.concatenate([s_look, s_points[fine]])
                 tracked = True
-            w_look, ok, candidate = self._candidates(s_look)
-            world_points = np.full((n, 3), np.nan, dtype=np.float32)
-            world_points[look] = w_look
-            examined = np.zeros(n, dtype=bool)
-            examined[look] = True
-            index = look[candidate]
-            pool = [look[ok]]
+            world_points, ok, candidate = self._candidates(s_look)
         n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
         if n_invalid == len(ok):
-            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid, examined=examined)
+            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid, examined=look)
+        index = np.flatnonzero(candidate)  # rows of world_points
         if len(index) == 0:
-            return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=examined)
+            return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=look)
 
         n_candidates = len(index)
         person = self._choose_person(world_points[index])
         if person is None:
             return self._empty(
                 n, world_points, f"no plausible person among {len(index)} foreground returns{dropped}",
-                n_invalid, len(index), examined=examined,
+                n_invalid, len(index), examined=look,
             )
         index = index[person]
         if k > 1:
-            c = self.config
             g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
             if not tracked and g_normals is not None and len(index) < c.n_points and c.roi_returns > 0:
-                index, fine = self._around_person(s_points, k, index, world_points, examined, g_normals @ self._R.T)
-                pool.append(fine)
-                g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
+                fine = self._in_wedge(s_points, k, g_normals @ self._R.T)
+                if len(fine):
+                    w_fine, ok_fine, candidate = self._candidates(s_points[fine])
+                    lo, hi = world_points[index].min(axis=0) - c.roi_pad, world_points[index].max(axis=0) + c.roi_pad
+                    with np.errstate(invalid="ignore"):
+                        candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
+                    index = np.concatenate([index, len(look) + np.flatnonzero(candidate)])
+                    look, world_points = np.concatenate([look, fine]), np.concatenate([world_points, w_fine])
+                    ok = np.concatenate([ok, ok_fine])
+                    g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
             self._s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
+        if c.regrow_radius > 0:
+            index = np.concatenate([index, self._regrow(world_points, index, ok)])
         foreground = np.zeros(n, dtype=bool)
-        foreground[index] = True
-        if self.config.regrow_radius > 0:
-            pool = np.concatenate(pool) if len(pool) > 1 else pool[0]
-            grown = self._regrow(world_points, index, pool, foreground)
-            foreground[grown] = True
-            index = np.concatenate([index, grown])
+        foreground[index if look is None else look[index]] = True
         g_person = world_points[index]
         centroid = g_person.mean(axis=0)
         self._last_centroid = centroid[[0, 2]]
         self._frames_since_seen = 0
 
-        sampled = np.zeros((self.config.n_points, 3), dtype=np.float32)
-        valid = np.zeros(self.config.n_points, dtype=bool)
-        if len(g_person) > self.config.n_points:
-            pick = self._rng.choice(len(g_person), self.config.n_points, replace=False)
+        sampled = np.zeros((c.n_points, 3), dtype=np.float32)
+        valid = np.zeros(c.n_points, dtype=bool)
+        if len(g_person) > c.n_points:
+            pick = self._rng.choice(len(g_person), c.n_points, replace=False)
             sampled[:] = g_person[pick]
             valid[:] = True
         else:
@@ -257,7 +275,7 @@ class Segmenter:
         return Segmentation(
             world_points=world_points, foreground=foreground, sampled=sampled, valid=valid,
             found=True, reason=f"ok{dropped}", n_invalid=n_invalid, n_candidates=n_candidates,
-            centroid=centroid, examined=examined,
+            centroid=centroid, examined=look,
         )
 
     def _in_wedge(self, s_points: np.ndarray, k: int, s_normals: np.ndarray) -> np.ndarray:
@@ -286,49 +304,31 @@ class Segmenter:
         fine = fine[in_wedge(s_points[fine], s_normals)]
         return fine[:: stride(len(fine), self.config.roi_returns)]
 
-    def _around_person(self, s_points: np.ndarray, k: int, index: np.ndarray, world_points: np.ndarray,
-                       examined: np.ndarray, s_normals: np.ndarray) -> np.ndarray:
-        """The person's frame indices ``index``, found at stride ``k`` alone, grown by the returns
-        of the wedge ``s_normals`` that holds them (``_in_wedge``): the candidates among them
-        inside the person's box grown by ``roi_pad``. Fills their rows of ``world_points`` (N, 3)
-        and ``examined`` (N,)."""
-        c = self.config
-        fine = self._in_wedge(s_points, k, s_normals)
-        if not len(fine):
-            return index, fine
-        g_person = world_points[index]
-        w_fine, ok, candidate = self._candidates(s_points[fine])
-        world_points[fine] = w_fine
-        examined[fine] = True
-        lo, hi = g_person.min(axis=0) - c.roi_pad, g_person.max(axis=0) + c.roi_pad
-        with np.errstate(invalid="ignore"):
-            candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
-        return np.concatenate([index, fine[candidate]]), fine[ok]
-
-    def _regrow(self, world_points: np.ndarray, index: np.ndarray, pool: np.ndarray,
-                foreground: np.ndarray) -> np.ndarray:
-        """Frame indices among ``pool`` (valid returns looked at) not yet ``foreground`` within
-        ``regrow_radius`` of the person's returns ``index`` and above the floor: the lower legs a
+    def _regrow(self, world_points: np.ndarray, index: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Rows of ``world_points`` (M, 3), valid (``ok``) and not the person's rows ``index``,
+        within ``regrow_radius`` of the person's returns and above the floor: the lower legs a
         noisy depth camera puts within its background margin of the floor behind them, and
         returns the clustering cut off. Twice, so a second ring of returns can join the first."""
         c = self.config
         r = c.regrow_radius
-        person, grown = world_points[index], []
-        w = world_points[pool].T  # (3, P): one row a coordinate, compared a row at a time
+        person = world_points[index]
         lo, hi = person.min(axis=0) - r, person.max(axis=0) + r
         if self._has_floor:
             lo[1] = max(lo[1], c.floor_clearance)
-        keep = (w[0] >= lo[0]) & (w[0] <= hi[0]) & (w[2] >= lo[2]) & (w[2] <= hi[2]) & (w[1] > lo[1]) & (w[1] <= hi[1])
-        pool = pool[keep]
-        pool = pool[~foreground[pool]]
-        w = world_points[pool]
+        w = world_points.T  # (3, M): one row a coordinate, compared a row at a time
+        with np.errstate(invalid="ignore"):
+            keep = ok & (w[0] >= lo[0]) & (w[0] <= hi[0]) & (w[2] >= lo[2]) & (w[2] <= hi[2]) & (w[1] > lo[1]) & (
+                w[1] <= hi[1])
+        keep[index] = False
+        pool = np.flatnonzero(keep)
+        grown = []
         for _ in range(2):
             if not len(pool) or not len(person):
                 break
-            distance, _ = cKDTree(person).query(w, k=1, distance_upper_bound=r)
+            distance, _ = cKDTree(person).query(world_points[pool], k=1, distance_upper_bound=r)
             near = distance <= r
             grown.append(pool[near])
-            person, pool, w = w[near], pool[~near], w[~near]
+            person, pool = world_points[pool[near]], pool[~near]
         return np.concatenate(grown) if grown else pool[:0]
 
     # ---------------------------------------------------------------------------------------

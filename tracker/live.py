@@ -55,7 +55,7 @@ class FrameResult:
     seq: int  # per-sensor ingest counter; gaps mean frames dropped before processing
     timestamp: float  # the ingest frame's timestamp (seconds), echoed unchanged
     s_points: np.ndarray  # (N, 3) float32 raw returns, sensor frame (x fwd, y left, z up)
-    w_points: np.ndarray | None  # (N, 3) float32 world frame; None before calibration
+    w_points: np.ndarray | None  # (N, 3) float32 world frame (thinned: (M, 3), see examined); None uncalibrated
     foreground: np.ndarray | None  # (N,) bool person mask; None when not segmented
     pose: PoseFrame | None  # None when no person is tracked or the sensor is not calibrated
     latency_ms: dict[str, float]  # per stage ("segment", "model", "smooth", "ik"; the session adds "queue", "total")
@@ -64,6 +64,7 @@ class FrameResult:
     found: bool = False  # the segmenter found a person in this frame
     reason: str = ""  # why not ("ok" when found)
     calibration: Calibration | None = field(default=None, compare=False)  # the one in force for this frame
+    examined: np.ndarray | None = None  # (M,) frame indices of a thinned frame's w_points rows (Segmentation.examined)
 
 
 def _reset(stage: Estimator | PoseFilter | None) -> None:
@@ -142,7 +143,7 @@ class LiveTracker:
             self.sensor, self.steps - 1, float(timestamp), s_points,
             np.asarray(seg.world_points, dtype=np.float32), np.asarray(seg.foreground, dtype=bool), pose, latency,
             "lost" if self.lost else "tracking", found=bool(seg.found), reason=str(seg.reason),
-            calibration=calibration,
+            calibration=calibration, examined=getattr(seg, "examined", None),
         )
 
     def track(self, seg: Segmentation, latency: dict[str, float] | None = None, *,
