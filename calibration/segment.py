@@ -294,13 +294,13 @@ class Segmenter:
             fine = np.flatnonzero(in_wedge(s_points, s_normals))
             fine = fine[fine % k != 0]
             return fine[:: stride(len(fine), self.config.roi_returns)]
-        members = np.flatnonzero(in_wedge(s_points[::k], s_normals))
-        if not len(members):
-            return members
-        cells = np.union1d(members, members - 1)
-        fine = (cells[cells >= 0, None] * k + np.arange(1, k)).ravel()  # (C * (k - 1),)
+        inside = in_wedge(s_points[::k], s_normals)  # (ceil(n / k),)
+        inside[:-1] |= inside[1:]  # the gap after stride return c is taken when c or c + 1 is in the wedge
+        cells = np.flatnonzero(inside)  # (C,)
+        # the gaps' returns cells[c] * k + 1 ... + k - 1, every k2-th of the C (k - 1) of them
+        j = np.arange(0, len(cells) * (k - 1), stride(len(cells) * (k - 1), 2 * self.config.roi_returns))
+        fine = cells[j // (k - 1)] * k + 1 + j % (k - 1)
         fine = fine[fine < n]
-        fine = fine[:: stride(len(fine), 2 * self.config.roi_returns)]
         fine = fine[in_wedge(s_points[fine], s_normals)]
         return fine[:: stride(len(fine), self.config.roi_returns)]
 
