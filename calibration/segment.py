@@ -64,8 +64,8 @@ class SegmentConfig:
     cluster_voxel: float = 0.05  # m: DBSCAN runs on one point per voxel (0: on every point)
     max_reps: int = 250  # voxels: above this the voxel grows (see Segmenter._cluster)
     max_cluster_points: int = 4000
-    max_returns: int = 8000  # a larger frame is thinned to every k-th return (0: never thinned)
-    roi_returns: int = 4000  # at most this many more, around a person the coarse pass left thin
+    max_returns: int = 12000  # a larger frame is thinned (0: never); above the ML-X grid (10,752 rays)
+    roi_returns: int = 3000  # at most this many more, around where the person is
     roi_pad: float = 0.2  # m: the person's box and wedge grow by this for those
     regrow_radius: float = 0.0  # m: returns this near the person join it (0: off; see Segmenter._regrow)
     seed: int = 0

@@ -19,7 +19,7 @@ T = sy.sensor_transform(1.3, np.deg2rad(-5.0), np.deg2rad(1.0))
 
 def test_stride_hand_cases():
     assert stride(100, 0) == 1 and stride(100, 100) == 1 and stride(0, 10) == 1
-    assert stride(101, 100) == 2 and stride(132_500, 8000) == 17
+    assert stride(101, 100) == 2 and stride(132_500, 8000) == 17 and stride(10_752, 10_752) == 1
     for n in (1, 7999, 8000, 8001, 65_536, 132_500):
         k = stride(n, 8000)
         assert -(-n // k) <= 8000 and (k == 1 or -(-n // (k - 1)) > 8000)  # the smallest that fits
