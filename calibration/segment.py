@@ -46,6 +46,20 @@ o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 ORDERED_ABOVE = 4
 
 
+def _gaps(members: np.ndarray, k: int, n: int, budget: int) -> np.ndarray:
+    """Frame indices between stride returns: for each stride return c in ``members`` (indices into
+    the stride's returns, ascending), the k - 1 returns after it and the k - 1 before it, every
+    k2-th of them so that at most ``budget`` remain, evenly spaced, all below ``n``."""
+    inside = np.zeros(-(-n // k), dtype=bool)
+    inside[members] = True
+    inside[:-1] |= inside[1:]  # the gap after stride return c is taken when c or c + 1 is a member
+    cells = np.flatnonzero(inside)  # (C,)
+    # the gaps' returns cells[c] * k + 1 ... + k - 1, every k2-th of the C (k - 1) of them
+    j = np.arange(0, len(cells) * (k - 1), stride(len(cells) * (k - 1), budget))
+    fine = cells[j // (k - 1)] * k + 1 + j % (k - 1)
+    return fine[fine < n]
+
+
 @dataclass(frozen=True)
 class SegmentConfig:
     n_points: int = 256
@@ -224,6 +238,15 @@ class Segmenter:
                 look, s_look = np.concatenate([look, fine]), np.concatenate([s_look, s_points[fine]])
                 tracked = True
             world_points, ok, candidate = self._candidates(s_look)
+            if not tracked and c.roi_returns > 0 and candidate.any():
+                # no person to follow: the stride's candidates are seeds, and the returns between
+                # them and their stride neighbours are examined too (a far person on a 360-degree
+                # sensor is a dozen stride returns, too few to be a plausible cluster alone)
+                fine = _gaps(np.flatnonzero(candidate), k, n, c.roi_returns)
+                if len(fine):
+                    w_fine, ok_fine, candidate_fine = self._candidates(s_points[fine])
+                    look, world_points = np.concatenate([look, fine]), np.concatenate([world_points, w_fine])
+                    ok, candidate = np.concatenate([ok, ok_fine]), np.concatenate([candidate, candidate_fine])
         n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
         if n_invalid == len(ok):
@@ -294,13 +317,7 @@ class Segmenter:
             fine = np.flatnonzero(in_wedge(s_points, s_normals))
             fine = fine[fine % k != 0]
             return fine[:: stride(len(fine), self.config.roi_returns)]
-        inside = in_wedge(s_points[::k], s_normals)  # (ceil(n / k),)
-        inside[:-1] |= inside[1:]  # the gap after stride return c is taken when c or c + 1 is in the wedge
-        cells = np.flatnonzero(inside)  # (C,)
-        # the gaps' returns cells[c] * k + 1 ... + k - 1, every k2-th of the C (k - 1) of them
-        j = np.arange(0, len(cells) * (k - 1), stride(len(cells) * (k - 1), 2 * self.config.roi_returns))
-        fine = cells[j // (k - 1)] * k + 1 + j % (k - 1)
-        fine = fine[fine < n]
+        fine = _gaps(np.flatnonzero(in_wedge(s_points[::k], s_normals)), k, n, 2 * self.config.roi_returns)
         fine = fine[in_wedge(s_points[fine], s_normals)]
         return fine[:: stride(len(fine), self.config.roi_returns)]
 
