@@ -16,11 +16,14 @@ For each frame (N returns in the sensor frame):
    a validity mask, world coordinates.
 
 A frame of more than ``max_returns`` returns (a depth camera, a 64-128 ring LiDAR) is thinned
-first (``calibration.thinning``): steps 1-6 run on every k-th return, and when that leaves the
-person fewer than ``n_points`` returns, the returns in the vertical wedge of directions that holds
-the person are examined too (at most ``roi_returns``), and those nearer than the room, above the
-floor and inside the person's box grown by ``roi_pad`` join the person. ``examined`` says which
-returns were looked at; the others are neither person nor background (their world rows are NaN).
+first (``calibration.thinning``): steps 1-6 run on every k-th return plus, while a person is
+followed, the returns in the vertical wedge of directions that held them last frame (at most
+``roi_returns``); on a frame that looks for a person, the stride's candidates seed the returns
+between them and their stride neighbours (at most ``roi_returns``), and a person found with fewer
+than ``n_points`` returns grows by its own wedge's candidates inside its box grown by
+``roi_pad``. ``examined`` lists the returns looked at and ``world_points`` holds theirs only; the
+others are neither person nor background. ``regrow_radius`` > 0 (a noisy depth camera) adds the
+valid returns near the person above the floor.
 
 Without a background model every finite return is a candidate (slower: clustering then runs on up
 to ``max_cluster_points`` random returns and the rest take their nearest neighbour's label).

@@ -10,16 +10,21 @@ passes, both deterministic and spatially even:
    order (a fixed pattern's drivers send rows or rings in turn; a rosette its firing order), so a
    stride over the array is a stride over the rays: every ring or image row, every k-th column.
    The background test, the floor cut and the clustering run on these only, and find the person.
-2. **around the person** (``wedge_normals``, ``in_wedge``): when the coarse person has fewer than
-   the network's 256 points (a 360-degree sensor spends nearly all its rays on the room; a
-   QT128 at k = 15 leaves 20-40 returns on a person), the returns inside the vertical wedge of
-   directions from the sensor that holds the person (world-vertical, so it is two half-space
-   tests, two dot products a return, no trigonometry) are examined too, every k2-th of them
-   (at most ``roi_returns``). The ones nearer than the room, above the floor and inside the
-   person's box (grown by ``roi_pad``) join the person.
+2. **around the person** (``wedge_normals``, ``in_wedge``): while a person is followed, the
+   returns inside the vertical wedge of directions from the sensor that held them last frame,
+   grown by ``roi_pad`` (world-vertical, so it is two half-space tests, two dot products a
+   return, no trigonometry), every k2-th of them (at most ``roi_returns``), go through the same
+   steps as the stride's. A 360-degree sensor spends nearly all its rays on the room: a QT128 at
+   k = 10 leaves 15-40 returns on a person, the wedge gives back most of the rest. On the frame a
+   person is found with fewer than the network's 256 points, its own wedge's returns nearer than
+   the room, above the floor and inside its box (grown by ``roi_pad``) join it.
 
-So at most ``max_returns + roi_returns`` returns reach the transform and the background test,
-and all N only two dot products. Returns the segmenter did not examine are in neither the person
+When no person is being followed (the first frame, or after a loss), the stride's candidates
+also seed the returns between them and their stride neighbours (at most ``roi_returns``: a far
+person on a 360-degree sensor is a dozen stride returns, too few to be a plausible cluster alone).
+So at most ``max_returns + roi_returns`` returns reach the transform and the background test on a
+frame that follows the person, ``max_returns + 2 * roi_returns`` on one that looks for them, and
+all N only two dot products. Returns the segmenter did not examine are in neither the person
 nor the background: ``Segmentation.examined`` lists the ones it did, and precision and recall are
 counted over those (docs/sensor-profiles.md).
 """

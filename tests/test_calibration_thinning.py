@@ -89,15 +89,18 @@ def test_a_dense_frame_is_thinned_before_the_background_test(dense):
     counted = _Counted(calibration)
     segmenter = Segmenter(counted, config)
     tp = fp = fn = 0
-    for points, truth in walk:
+    for i, (points, truth) in enumerate(walk):
         assert len(points) > 120_000
         counted.background.sizes.clear()
         result = segmenter.apply(points)
-        assert sum(counted.background.sizes) <= config.max_returns + config.roi_returns
+        # the first frame looks for the person (its stride candidates seed up to roi_returns more);
+        # the others follow it
+        budget = config.max_returns + (2 if i == 0 else 1) * config.roi_returns
+        assert sum(counted.background.sizes) <= budget, (i, counted.background.sizes)
         assert result.found and result.examined is not None
         examined = result.examined_mask()
         assert len(np.unique(result.examined)) == len(result.examined) == len(result.world_points)
-        assert len(result.examined) <= config.max_returns + config.roi_returns
+        assert len(result.examined) <= budget
         assert not (result.foreground & ~examined).any()  # only examined returns are labelled
         # world_points row i is return examined[i]
         R, t = T[:3, :3], T[:3, 3]
