@@ -15,6 +15,16 @@ For each frame (N returns in the sensor frame):
 7. the paper's fixed input: 256 points, a seeded random subset above 256, zero padding below, with
    a validity mask, world coordinates.
 
+A frame of more than ``max_returns`` returns (a depth camera, a 64-128 ring LiDAR) is thinned
+first (``calibration.thinning``): steps 1-6 run on every k-th return plus, while a person is
+followed, the returns in the vertical wedge of directions that held them last frame (at most
+``roi_returns``); on a frame that looks for a person, the stride's candidates seed the returns
+between them and their stride neighbours (at most ``roi_returns``), and a person found with fewer
+than ``n_points`` returns grows by its own wedge's candidates inside its box grown by
+``roi_pad``. ``examined`` lists the returns looked at and ``world_points`` holds theirs only; the
+others are neither person nor background. ``regrow_radius`` > 0 (a noisy depth camera) adds the
+valid returns near the person above the floor.
+
 Without a background model every finite return is a candidate (slower: clustering then runs on up
 to ``max_cluster_points`` random returns and the rest take their nearest neighbour's label).
 """
@@ -29,8 +39,28 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from calibration.errors import CalibrationError
+from calibration.thinning import in_wedge, stride, wedge_normals
 
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
+
+# A frame this many times max_returns or larger is taken to come in ray order (see _in_wedge); a
+# smaller one (a Mid-360's 20,000 returns, in firing order) has every return tested for the wedge.
+ORDERED_ABOVE = 4
+
+
+def _gaps(members: np.ndarray, k: int, n: int, budget: int) -> np.ndarray:
+    """Frame indices between stride returns: for each stride return c in ``members`` (indices into
+    the stride's returns, ascending), the k - 1 returns after it and the k - 1 before it, every
+    k2-th of them so that at most ``budget`` remain, evenly spaced, all below ``n``."""
+    inside = np.zeros(-(-n // k), dtype=bool)
+    inside[members] = True
+    inside[:-1] |= inside[1:]  # the gap after stride return c is taken when c or c + 1 is a member
+    cells = np.flatnonzero(inside)  # (C,)
+    # the gaps' returns cells[c] * k + 1 ... + k - 1, every k2-th of the C (k - 1) of them
+    j = np.arange(0, len(cells) * (k - 1), stride(len(cells) * (k - 1), budget))
+    fine = cells[j // (k - 1)] * k + 1 + j % (k - 1)
+    return fine[fine < n]
 
 
 @dataclass(frozen=True)
@@ -51,6 +81,10 @@ class SegmentConfig:
     cluster_voxel: float = 0.05  # m: DBSCAN runs on one point per voxel (0: on every point)
     max_reps: int = 250  # voxels: above this the voxel grows (see Segmenter._cluster)
     max_cluster_points: int = 4000
+    max_returns: int = 12000  # a larger frame is thinned (0: never); above the ML-X grid (10,752 rays)
+    roi_returns: int = 3000  # at most this many more, around where the person is
+    roi_pad: float = 0.2  # m: the person's box and wedge grow by this for those
+    regrow_radius: float = 0.0  # m: returns this near the person join it (0: off; see Segmenter._regrow)
     seed: int = 0
 
     @classmethod
@@ -82,6 +116,8 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
     "max_width": (0.1, 10.0), "max_jump": (0.01, 10.0), "lost_after": (0, 100000), "merge_gap": (0.0, 5.0),
     "nb_neighbors": (0, 1000), "std_ratio": (0.1, 100.0), "cluster_voxel": (0.0, 1.0),
     "max_reps": (1, 1000000), "max_cluster_points": (1, 10000000), "seed": (0, 2**63 - 1),
+    "max_returns": (0, 100000000), "roi_returns": (0, 100000000), "roi_pad": (0.0, 2.0),
+    "regrow_radius": (0.0, 1.0),
 }
 
 
@@ -89,7 +125,13 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
 class Segmentation:
     """One frame's result. ``world_points`` (N, 3) all input returns in the world (NaN rows stay
     NaN), ``foreground`` (N,) the person's returns, ``sampled`` (n_points, 3) world, ``valid``
-    (n_points,), ``found`` whether a person was found and ``reason`` why not (or "ok")."""
+    (n_points,), ``found`` whether a person was found and ``reason`` why not (or "ok").
+
+    A thinned frame (more than ``max_returns`` returns) has ``examined`` (M,) int64, the frame
+    indices of the M returns it looked at (the stride's, then the wedge's), and ``world_points``
+    (M, 3) holds those only, row i return ``examined[i]`` (a world copy of every return would cost
+    more than the segmentation; ``person_world()`` works either way). ``foreground`` stays (N,).
+    """
 
     world_points: np.ndarray
     foreground: np.ndarray
@@ -100,6 +142,23 @@ class Segmentation:
     n_invalid: int = 0  # dropped NaN/inf/zero rows
     n_candidates: int = 0  # returns left after background and floor removal
     centroid: np.ndarray | None = None  # (3,) world, of the person
+    examined: np.ndarray | None = None  # (M,) int64 frame indices; None when the frame was not thinned
+
+    def examined_mask(self) -> np.ndarray:
+        """(N,) bool: the returns looked at (all of them when the frame was not thinned)."""
+        if self.examined is None:
+            return np.ones(len(self.foreground), dtype=bool)
+        mask = np.zeros(len(self.foreground), dtype=bool)
+        mask[self.examined] = True
+        return mask
+
+    def person_world(self) -> np.ndarray:
+        """(P, 3) world points of the person's returns, in frame order."""
+        if self.examined is None:
+            return self.world_points[self.foreground]
+        order = np.argsort(self.examined, kind="stable")
+        rows = order[self.foreground[self.examined[order]]]
+        return self.world_points[rows]
 
 
 class Segmenter:
@@ -120,11 +179,13 @@ class Segmenter:
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.config.seed)
         self._last_centroid: np.ndarray | None = None  # (2,) world x, z
+        self._s_wedge: np.ndarray | None = None  # (2, 3) sensor-frame normals of the wedge around the person
         self._frames_since_seen = 0
 
     # ---------------------------------------------------------------------------------------
 
-    def _empty(self, n: int, world_points, reason: str, n_invalid: int = 0, n_candidates: int = 0):
+    def _empty(self, n: int, world_points, reason: str, n_invalid: int = 0, n_candidates: int = 0,
+               examined: np.ndarray | None = None):
         self._frames_since_seen += 1
         return Segmentation(
             world_points=world_points,
@@ -135,7 +196,29 @@ class Segmenter:
             reason=reason,
             n_invalid=n_invalid,
             n_candidates=n_candidates,
+            examined=examined,
         )
+
+    def _candidates(self, s_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(world points (M, 3), valid (M,), candidate (M,)) of returns ``s_points`` (M, 3): valid
+        are the finite, non-zero rows; candidates the valid ones nearer than the room and above
+        the floor."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            # (R (3, M)).T: numpy's (M, 3) @ (3, 3) takes a path several times slower
+            world_points = (self._R.T @ s_points.T).T + self._t  # (M, 3)
+            r2 = np.einsum("ij,ij->i", s_points, s_points)  # (M,) non-finite iff a coordinate is
+        ok = np.isfinite(r2) & (r2 > 0)
+        background = self.calibration.background
+        if background is None:
+            candidate = ok.copy()
+        elif ok.all():
+            candidate = background.foreground_mask(s_points)
+        else:
+            candidate = np.zeros(len(s_points), dtype=bool)
+            candidate[ok] = background.foreground_mask(s_points[ok])
+        if self._has_floor:
+            candidate &= world_points[:, 1] > self.config.floor_clearance
+        return world_points, ok, candidate
 
     def apply(self, s_points) -> Segmentation:
         """Segment one frame of returns ``s_points`` (N, 3) in the sensor frame."""
@@ -144,50 +227,72 @@ class Segmenter:
             return self._empty(0, np.zeros((0, 3), np.float32), "empty frame")
         if s_points.ndim != 2 or s_points.shape[1] != 3:
             raise CalibrationError(f"frame has shape {s_points.shape}, expected (N, 3) points")
+        c = self.config
         n = len(s_points)
-        with np.errstate(invalid="ignore", over="ignore"):
-            world_points = s_points @ self._R + self._t  # (N, 3)
-            r2 = np.einsum("ij,ij->i", s_points, s_points)  # (N,) non-finite iff a coordinate is
-        ok = np.isfinite(r2) & (r2 > 0)
-        n_invalid = int(n - ok.sum())
+        k = stride(n, c.max_returns)
+        look = None  # frame index of each examined return (None: return i is row i)
+        tracked = False
+        if k == 1:
+            world_points, ok, candidate = self._candidates(s_points)
+        else:  # a dense frame: every k-th return, and around where the person was (calibration.thinning)
+            look, s_look = np.arange(0, n, k), s_points[::k]
+            if self._s_wedge is not None and self._frames_since_seen < c.lost_after:
+                fine = self._in_wedge(s_points, k, self._s_wedge)
+                look, s_look = np.concatenate([look, fine]), np.concatenate([s_look, s_points[fine]])
+                tracked = True
+            world_points, ok, candidate = self._candidates(s_look)
+            if not tracked and c.roi_returns > 0 and candidate.any():
+                # no person to follow: the stride's candidates are seeds, and the returns between
+                # them and their stride neighbours are examined too (a far person on a 360-degree
+                # sensor is a dozen stride returns, too few to be a plausible cluster alone)
+                fine = _gaps(np.flatnonzero(candidate), k, n, c.roi_returns)
+                if len(fine):
+                    w_fine, ok_fine, candidate_fine = self._candidates(s_points[fine])
+                    look, world_points = np.concatenate([look, fine]), np.concatenate([world_points, w_fine])
+                    ok, candidate = np.concatenate([ok, ok_fine]), np.concatenate([candidate, candidate_fine])
+        n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
-        if n_invalid == n:
-            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid)
-
-        background = self.calibration.background
-        if background is None:
-            candidate = ok
-        else:
-            if n_invalid:
-                candidate = np.zeros(n, dtype=bool)
-                candidate[ok] = background.foreground_mask(s_points[ok])
-            else:
-                candidate = background.foreground_mask(s_points)
-        if self._has_floor:
-            candidate &= world_points[:, 1] > self.config.floor_clearance
-        index = np.flatnonzero(candidate)
+        if n_invalid == len(ok):
+            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid, examined=look)
+        index = np.flatnonzero(candidate)  # rows of world_points
         if len(index) == 0:
-            return self._empty(n, world_points, f"only background{dropped}", n_invalid)
+            return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=look)
 
         n_candidates = len(index)
         person = self._choose_person(world_points[index])
         if person is None:
             return self._empty(
                 n, world_points, f"no plausible person among {len(index)} foreground returns{dropped}",
-                n_invalid, len(index),
+                n_invalid, len(index), examined=look,
             )
         index = index[person]
+        if k > 1:
+            g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
+            if not tracked and g_normals is not None and len(index) < c.n_points and c.roi_returns > 0:
+                fine = self._in_wedge(s_points, k, g_normals @ self._R.T)
+                if len(fine):
+                    w_fine, ok_fine, candidate = self._candidates(s_points[fine])
+                    lo, hi = world_points[index].min(axis=0) - c.roi_pad, world_points[index].max(axis=0) + c.roi_pad
+                    with np.errstate(invalid="ignore"):
+                        candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
+                    index = np.concatenate([index, len(look) + np.flatnonzero(candidate)])
+                    look, world_points = np.concatenate([look, fine]), np.concatenate([world_points, w_fine])
+                    ok = np.concatenate([ok, ok_fine])
+                    g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
+            self._s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
+        if c.regrow_radius > 0:
+            index = np.concatenate([index, self._regrow(world_points, index, ok)])
         foreground = np.zeros(n, dtype=bool)
-        foreground[index] = True
+        foreground[index if look is None else look[index]] = True
         g_person = world_points[index]
         centroid = g_person.mean(axis=0)
         self._last_centroid = centroid[[0, 2]]
         self._frames_since_seen = 0
 
-        sampled = np.zeros((self.config.n_points, 3), dtype=np.float32)
-        valid = np.zeros(self.config.n_points, dtype=bool)
-        if len(g_person) > self.config.n_points:
-            pick = self._rng.choice(len(g_person), self.config.n_points, replace=False)
+        sampled = np.zeros((c.n_points, 3), dtype=np.float32)
+        valid = np.zeros(c.n_points, dtype=bool)
+        if len(g_person) > c.n_points:
+            pick = self._rng.choice(len(g_person), c.n_points, replace=False)
             sampled[:] = g_person[pick]
             valid[:] = True
         else:
@@ -196,8 +301,55 @@ class Segmenter:
         return Segmentation(
             world_points=world_points, foreground=foreground, sampled=sampled, valid=valid,
             found=True, reason=f"ok{dropped}", n_invalid=n_invalid, n_candidates=n_candidates,
-            centroid=centroid,
+            centroid=centroid, examined=look,
         )
+
+    def _in_wedge(self, s_points: np.ndarray, k: int, s_normals: np.ndarray) -> np.ndarray:
+        """Frame indices of returns in the wedge ``s_normals`` (2, 3, sensor frame) that the
+        stride ``k`` does not take: at most ``roi_returns``, evenly spaced.
+
+        A frame of up to ``ORDERED_ABOVE`` x ``max_returns`` returns has every return tested (two
+        dot products each). A larger one has the test run on the stride's returns, and then on the
+        k - 1 returns after each one in the wedge and after the one before it: in a frame sent in
+        ray order (ring by ring, image row by row, as the drivers of such dense sensors send
+        them) the wedge's returns lie between those. Either way at most twice the budget of them
+        is gathered and tested.
+        """
+        n = len(s_points)
+        if n <= ORDERED_ABOVE * self.config.max_returns:
+            fine = np.flatnonzero(in_wedge(s_points, s_normals))
+            fine = fine[fine % k != 0]
+            return fine[:: stride(len(fine), self.config.roi_returns)]
+        fine = _gaps(np.flatnonzero(in_wedge(s_points[::k], s_normals)), k, n, 2 * self.config.roi_returns)
+        fine = fine[in_wedge(s_points[fine], s_normals)]
+        return fine[:: stride(len(fine), self.config.roi_returns)]
+
+    def _regrow(self, world_points: np.ndarray, index: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Rows of ``world_points`` (M, 3), valid (``ok``) and not the person's rows ``index``,
+        within ``regrow_radius`` of the person's returns and above the floor: the lower legs a
+        noisy depth camera puts within its background margin of the floor behind them, and
+        returns the clustering cut off. Twice, so a second ring of returns can join the first."""
+        c = self.config
+        r = c.regrow_radius
+        person = world_points[index]
+        lo, hi = person.min(axis=0) - r, person.max(axis=0) + r
+        if self._has_floor:
+            lo[1] = max(lo[1], c.floor_clearance)
+        w = world_points.T  # (3, M): one row a coordinate, compared a row at a time
+        with np.errstate(invalid="ignore"):
+            keep = ok & (w[0] >= lo[0]) & (w[0] <= hi[0]) & (w[2] >= lo[2]) & (w[2] <= hi[2]) & (w[1] > lo[1]) & (
+                w[1] <= hi[1])
+        keep[index] = False
+        pool = np.flatnonzero(keep)
+        grown = []
+        for _ in range(2):
+            if not len(pool) or not len(person):
+                break
+            distance, _ = cKDTree(person).query(world_points[pool], k=1, distance_upper_bound=r)
+            near = distance <= r
+            grown.append(pool[near])
+            person, pool = world_points[pool[near]], pool[~near]
+        return np.concatenate(grown) if grown else pool[:0]
 
     # ---------------------------------------------------------------------------------------
 
