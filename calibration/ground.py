@@ -9,6 +9,16 @@ lies below the sensor is a floor candidate; the floor is the lowest candidate th
 least squares on its inliers with a threshold that shrinks to the observed residual spread, so the
 RANSAC plane's slack (its ``distance_threshold``) does not bias the normal.
 
+With a range-noise model (``range_std`` + ``range_std_quadratic`` * r², a profile's, std along the
+ray) the refinement is the maximum-likelihood plane for noise along the ray instead
+(``refine_plane_rays``): each ray's inverse range is linear in the plane, and each is weighted by
+the inverse of its noise variance. Orthogonal least squares on such a cloud is biased, not only
+noisy: a depth camera's floor 6 m away is 18 cm noisy along rays that graze it, the noise's slant
+component tilts the fitted normal towards the far points (the plane pivots about the centroid,
+a metre or more under the sensor's feet), and the 3-sigma clip, which cuts the far points' wide
+tails but not the near points', adds to it (D455: up to 1.2 cm of height error; see
+docs/calibration.md).
+
 Calibrated world frame (docs/interfaces.md): +y up, floor at y = 0, origin on the floor directly
 under the sensor, +z the sensor's forward axis projected on the floor, x = y × z (the sensor's left).
 """
@@ -86,6 +96,85 @@ def refine_plane(
     return plane, inliers, rms
 
 
+def _ray_plane_fit(
+    s_rays: np.ndarray, inv_range: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
+    """Weighted least-squares plane (a, b, c, d), unit normal, from rays (N, 3) unit and their
+    inverse ranges (N,): on the plane n.p + d = 0, p = r u, so 1 / r = q.u with q = -n / d, linear
+    in q with the ray directions exact (the noise is all in the range)."""
+    sw = np.sqrt(weights)[:, None]
+    q, *_ = np.linalg.lstsq(s_rays * sw, inv_range * sw[:, 0], rcond=None)  # (3,)
+    norm = float(np.linalg.norm(q))
+    if not np.isfinite(norm) or norm < 1e-9:
+        return np.full(4, np.nan)
+    return np.concatenate([-q / norm, [1.0 / norm]])
+
+
+def refine_plane_rays(
+    points: np.ndarray,
+    plane: np.ndarray,
+    *,
+    distance_threshold: float,
+    range_std: float,
+    range_std_quadratic: float = 0.0,
+    iterations: int = 30,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``refine_plane`` for points (N, 3) whose noise is along the ray from the sensor (origin), with
+    std ``range_std + range_std_quadratic * r**2`` (m) at range r.
+
+    Each pass fits 1 / r = q.u (``_ray_plane_fit``) on the inliers, weighted by 1 / var(1 / r) =
+    r*^4 / std(r*)^2 at the range r* the current plane predicts along the ray (the predicted, not
+    the measured range, so a weight does not depend on its own noise). A point is an inlier when
+    its range residual is within three robust standard deviations of the normalised residuals
+    (residual / std(r*)), so the overall noise level may differ from the model's (a per-ray median
+    of several frames, a noisier unit): only the model's shape matters. The first pass takes the
+    points within ``distance_threshold`` of ``plane``; the threshold never falls below 5 mm of
+    range, nor is an inlier farther from the plane than ``distance_threshold``. It stops when the
+    inliers stop changing (a far floor's clipped tails move the plane slowly: 8 passes left a D455
+    floor 0.35 cm off where 20 reach 0.02 cm) or after ``iterations`` passes. Returns (plane (4,),
+    inlier mask (N,), rms of the inliers' distances to the plane).
+    """
+    if not (np.isfinite(range_std) and range_std > 0) or not (
+        np.isfinite(range_std_quadratic) and range_std_quadratic >= 0
+    ):
+        raise CalibrationError(
+            f"range noise model must have range_std > 0 and range_std_quadratic >= 0, got "
+            f"{range_std!r}, {range_std_quadratic!r}"
+        )
+    r = np.linalg.norm(points, axis=1)  # (N,)
+    ok = r > 1e-6
+    s_rays = np.where(ok[:, None], points / np.maximum(r, 1e-6)[:, None], 0.0)  # (N, 3)
+    inliers = ok & (np.abs(points @ plane[:3] + plane[3]) < distance_threshold)
+    for _ in range(iterations):
+        if inliers.sum() < 3:
+            break
+        # predicted range along each inlier ray; the rays of inliers all meet the plane ahead
+        cos = -(s_rays[inliers] @ plane[:3])  # (I,) = d / r*
+        r_pred = plane[3] / np.maximum(cos, 1e-6)
+        std = range_std + range_std_quadratic * np.square(r_pred)
+        new_plane = _ray_plane_fit(s_rays[inliers], 1.0 / r[inliers], r_pred**4 / np.square(std))
+        if not np.isfinite(new_plane).all():
+            break
+        plane = new_plane
+        cos = -(s_rays @ plane[:3])  # (N,)
+        meets = ok & (cos > 1e-6)
+        r_pred = np.where(meets, plane[3] / np.maximum(cos, 1e-6), np.inf)
+        std = range_std + range_std_quadratic * np.square(np.where(meets, r_pred, 0.0))
+        z = np.where(meets, (r - r_pred) / std, np.inf)  # (N,) normalised range residual
+        spread = 1.4826 * np.median(np.abs(z[inliers & meets])) if (inliers & meets).any() else np.inf
+        new_inliers = meets & (np.abs(z) * std < np.maximum(3.0 * spread * std, 0.005))
+        # and never farther from the plane than the RANSAC threshold: 3 sigmas of a far floor's range
+        # noise (30-50 cm at 5-6 m on a D455) would take in the walls' bottom 10 cm, and a ray nearly
+        # parallel to the floor meets it so far away that any wall it hit would pass
+        new_inliers &= np.abs(points @ plane[:3] + plane[3]) < distance_threshold
+        if np.array_equal(new_inliers, inliers):
+            break
+        inliers = new_inliers
+    residual = points[inliers] @ plane[:3] + plane[3]
+    rms = float(np.sqrt(np.mean(residual**2))) if inliers.any() else float("nan")
+    return plane, inliers, rms
+
+
 def _in_plane_extent(points: np.ndarray, normal: np.ndarray) -> float:
     """Area (m²) of the 5-95 percentile box of ``points`` (N, 3) projected on the plane."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -155,13 +244,18 @@ def estimate_ground(
     s_up=(0.0, 0.0, 1.0),
     s_forward=(1.0, 0.0, 0.0),
     seed: int = 0,
+    range_std: float | None = None,
+    range_std_quadratic: float = 0.0,
 ) -> GroundEstimate:
     """Find the floor in ``frames`` (list of (N, 3) sensor-frame points) and the sensor pose.
 
     ``max_tilt`` (radians) bounds the angle between the floor normal and the sensor's up axis
     ``s_up``; ``min_inliers`` counts points of the ``voxel_size`` downsampled cloud (one per voxel,
     so a near floor does not outvote a far one by sheer density); ``min_extent`` m² is the smallest
-    floor patch accepted. Raises ``CalibrationError`` when no floor is in view.
+    floor patch accepted. ``range_std`` (m) and ``range_std_quadratic`` (m/m²), when given, are the
+    sensor's range noise along the ray, std ``range_std + range_std_quadratic * r**2``: the plane
+    is then refined by ``refine_plane_rays`` (weighted by each ray's noise), else by orthogonal
+    least squares (``refine_plane``). Raises ``CalibrationError`` when no floor is in view.
     """
     s_up = np.asarray(s_up, dtype=np.float64)
     s_up = s_up / np.linalg.norm(s_up)
@@ -209,7 +303,11 @@ def estimate_ground(
         )
     # Table tops and beds are floor-like too, but always above the floor.
     _, plane = max(candidates, key=lambda c: c[0])
-    plane, inliers, rms = refine_plane(s_points, plane, distance_threshold=distance_threshold)
+    if range_std is None:
+        plane, inliers, rms = refine_plane(s_points, plane, distance_threshold=distance_threshold)
+    else:
+        plane, inliers, rms = refine_plane_rays(s_points, plane, distance_threshold=distance_threshold,
+                                                range_std=range_std, range_std_quadratic=range_std_quadratic)
     plane = _orient_up(plane, s_up)
     if plane[3] <= 0:
         raise CalibrationError(f"refined floor plane {plane.tolist()} is not below the sensor")

@@ -364,6 +364,9 @@ def ground_for_profile(frames, profile, **ground_params):
     estimate; the Mid-360 never fires a ray twice."""
     from calibration.ground import estimate_ground
 
+    # the refinement weighs each ray by its range noise (calibration.ground.refine_plane_rays)
+    ground_params.setdefault("range_std", profile.range_std)
+    ground_params.setdefault("range_std_quadratic", profile.range_std_quadratic)
     if profile.pattern in ("rings", "pinhole"):
         try:
             return estimate_ground([mean_frame(frames)], **ground_params)
