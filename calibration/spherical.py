@@ -30,6 +30,14 @@ farther than ``room_radius + room_slope * r`` from every empty-room return (kept
 ``room_voxel`` grid, queried with a KD-tree for the few hundred candidates only). That check
 also takes the floor's grazing returns, and costs the feet nothing the floor cut does not.
 
+The room kept for that check is bounded, whatever the number of empty frames: one point per
+``room_voxel`` cell (the mean of the returns in it, which lies on the surface where the first
+return lay anywhere in the noise, so a noisy wall fills fewer cells), at most ``MAX_ROOM_POINTS``
+of them (past that the cell grows until they fit, and ``room_voxel`` records the cell used), and
+serialised rounded to 0.1 mm (``ROOM_QUANTUM``; a float32's shortest text is not what JSON
+writes). A Mid-360 room's calibration document was 7 MB for 10 empty frames and 20 MB for 400,
+past the server's 16 MiB PUT limit; see docs/calibration.md for the figures now.
+
 Bins should be about one ray apart for a fixed pattern (each ray keeps its own bin) and a little
 finer than a frame's spacing for a non-repeating one (the empty frames together fill them):
 ``for_pattern`` picks them from a profile. The table covers only the rows and columns the empty
@@ -45,6 +53,8 @@ from calibration.background import _as_points, _check_keys, _finite, _frames_lis
 from calibration.errors import CalibrationError
 
 BIN_FACTOR = 0.75
+MAX_ROOM_POINTS = 250_000  # about 6.5 MB of calibration document (26 bytes a point)
+ROOM_QUANTUM = 1e-4  # m: the room's points are serialised on this grid
 Q10_SIGMAS = 1.2816  # a Gaussian's 10 % quantile is this many standard deviations below its median
 
 
@@ -142,9 +152,9 @@ class SphericalBackground:
         self.spread = spread.reshape(H, W).astype(np.float32)
         self.window = (r0, c0)
         if self.room_radius > 0:
-            keys = np.floor(merged / self.room_voxel).astype(np.int64)
-            _, first = np.unique(keys, axis=0, return_index=True)
-            self._set_room(merged[np.sort(first)].astype(np.float32))
+            room = merged[np.einsum("ij,ij->i", merged, merged) > self.min_range**2].astype(np.float64)
+            self.room_voxel, points = voxel_means(room, self.room_voxel, MAX_ROOM_POINTS)
+            self._set_room(points.astype(np.float32))
         self._update_threshold()
         return self
 
@@ -253,7 +263,8 @@ class SphericalBackground:
             "params": np.array([self.az_bin_deg, self.el_bin_deg, self.margin, self.slope, self.spread_k,
                                 self.quantile, self.neighbourhood, self.min_range, self.room_radius,
                                 self.room_slope, self.room_voxel]),
-            "room_points": np.zeros((0, 3), np.float32) if self.room_points is None else self.room_points,
+            "room_points": (np.zeros((0, 3)) if self.room_points is None
+                            else np.round(self.room_points.astype(np.float64) / ROOM_QUANTUM) * ROOM_QUANTUM),
         }
 
     @classmethod
@@ -285,6 +296,21 @@ class SphericalBackground:
             bg._set_room(room)
         bg._update_threshold()
         return bg
+
+
+def voxel_means(points: np.ndarray, voxel: float, max_points: int) -> tuple[float, np.ndarray]:
+    """(voxel used, (M, 3) the mean of the points (N, 3) in each occupied cell), M <= ``max_points``:
+    the cell grows by the square root of the excess (a room is surfaces: cells scale as 1 / voxel^2)
+    until the means fit."""
+    while True:
+        keys = np.floor(points / voxel).astype(np.int64)
+        _, cell, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        if len(counts) <= max_points:
+            break
+        voxel *= 1.05 * np.sqrt(len(counts) / max_points)
+    cell = cell.ravel()
+    means = np.stack([np.bincount(cell, weights=points[:, k]) for k in range(3)], axis=1) / counts[:, None]
+    return float(voxel), means
 
 
 def for_pattern(profile, **params) -> SphericalBackground:
