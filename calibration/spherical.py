@@ -31,10 +31,10 @@ farther than ``room_radius + room_slope * r`` from every empty-room return (kept
 also takes the floor's grazing returns, and costs the feet nothing the floor cut does not.
 
 The room kept for that check is bounded, whatever the number of empty frames: one point per
-``room_voxel`` cell (the mean of the returns in it, which lies on the surface where the first
-return lay anywhere in the noise, so a noisy wall fills fewer cells), at most ``MAX_ROOM_POINTS``
-of them (past that the cell grows until they fit, and ``room_voxel`` records the cell used), and
-serialised rounded to 0.1 mm (``ROOM_QUANTUM``; a float32's shortest text is not what JSON
+``room_voxel`` cell (the mean of the returns in it, not whichever came first), at most
+``MAX_ROOM_POINTS`` of them (past that the cell grows until they fit, and ``room_voxel`` records
+the cell used; the 3D check's radius stays), and
+serialised rounded to 0.1 mm (``ROOM_DECIMALS``; a float32's shortest text is not what JSON
 writes). A Mid-360 room's calibration document was 7 MB for 10 empty frames and 20 MB for 400,
 past the server's 16 MiB PUT limit; see docs/calibration.md for the figures now.
 
@@ -54,7 +54,7 @@ from calibration.errors import CalibrationError
 
 BIN_FACTOR = 0.75
 MAX_ROOM_POINTS = 250_000  # about 6.5 MB of calibration document (26 bytes a point)
-ROOM_QUANTUM = 1e-4  # m: the room's points are serialised on this grid
+ROOM_DECIMALS = 4  # the room's points are serialised rounded to 0.1 mm (a short decimal in JSON)
 Q10_SIGMAS = 1.2816  # a Gaussian's 10 % quantile is this many standard deviations below its median
 
 
@@ -154,7 +154,7 @@ class SphericalBackground:
         if self.room_radius > 0:
             room = merged[np.einsum("ij,ij->i", merged, merged) > self.min_range**2].astype(np.float64)
             self.room_voxel, points = voxel_means(room, self.room_voxel, MAX_ROOM_POINTS)
-            self._set_room(points.astype(np.float32))
+            self._set_room(np.round(points, ROOM_DECIMALS).astype(np.float32))  # as to_arrays writes it
         self._update_threshold()
         return self
 
@@ -264,7 +264,7 @@ class SphericalBackground:
                                 self.quantile, self.neighbourhood, self.min_range, self.room_radius,
                                 self.room_slope, self.room_voxel]),
             "room_points": (np.zeros((0, 3)) if self.room_points is None
-                            else np.round(self.room_points.astype(np.float64) / ROOM_QUANTUM) * ROOM_QUANTUM),
+                            else np.round(self.room_points.astype(np.float64), ROOM_DECIMALS)),
         }
 
     @classmethod
