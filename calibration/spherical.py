@@ -387,12 +387,17 @@ def ground_for_profile(frames, profile, **ground_params):
     pixels) is reduced to its ray-by-ray median first (``mean_frame``). A depth camera's floor 4-6 m away is
     8-18 cm noisy (2 % at 4 m); averaged over 10 frames, its plane comes out within 0.02 degrees
     and 0.1 cm where the raw frames gave up to 1.3 degrees and 9 cm. The ML-X keeps its tuned raw
-    estimate; the Mid-360 never fires a ray twice."""
+    estimate; the Mid-360 never fires a ray twice. A profile whose noise grows with range (the
+    depth cameras) has its plane refined with each ray weighted by its noise (``range_std``,
+    ``range_std_quadratic`` of ``estimate_ground``): orthogonal least squares let the far floor's
+    noise tilt the D455's plane by 0.35 degrees and move it 1.2 cm."""
     from calibration.ground import estimate_ground
 
-    # the refinement weighs each ray by its range noise (calibration.ground.refine_plane_rays)
-    ground_params.setdefault("range_std", profile.range_std)
-    ground_params.setdefault("range_std_quadratic", profile.range_std_quadratic)
+    if profile.range_std_quadratic > 0:
+        # noise that grows with range (a depth camera's): each ray weighed by its noise
+        # (calibration.ground.refine_plane_rays); a constant noise keeps orthogonal least squares
+        ground_params.setdefault("range_std", profile.range_std)
+        ground_params.setdefault("range_std_quadratic", profile.range_std_quadratic)
     if profile.pattern in ("rings", "pinhole"):
         try:
             return estimate_ground([mean_frame(frames)], **ground_params)
