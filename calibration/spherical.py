@@ -393,7 +393,7 @@ def ground_for_profile(frames, profile, **ground_params):
     noise tilt the D455's plane by 0.35 degrees and move it 1.2 cm."""
     from calibration.ground import estimate_ground
 
-    if profile.range_std_quadratic > 0:
+    if getattr(profile, "range_std_quadratic", 0.0) > 0:
         # noise that grows with range (a depth camera's): each ray weighed by its noise
         # (calibration.ground.refine_plane_rays); a constant noise keeps orthogonal least squares
         ground_params.setdefault("range_std", profile.range_std)
@@ -430,7 +430,8 @@ def segment_parameters(profile) -> dict:
     spacing = max(profile.angular_spacing_deg())
     if spacing > SPARSE_DEG:
         params.update(eps=float(np.clip(3.0 * 5.0 * np.radians(spacing), DEFAULT_EPS, 0.3)), min_cluster_points=8)
-    noise = float(profile.range_noise_std(4.0))
+    # a pattern estimated from frames (calibration.pattern.EstimatedPattern) has no noise model
+    noise = float(profile.range_noise_std(4.0)) if hasattr(profile, "range_noise_std") else 0.0
     if noise > NOISY_AT_4M:
         params["regrow_radius"] = round(min(noise, 0.1), 3)
     return params
