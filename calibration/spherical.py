@@ -30,6 +30,14 @@ farther than ``room_radius + room_slope * r`` from every empty-room return (kept
 ``room_voxel`` grid, queried with a KD-tree for the few hundred candidates only). That check
 also takes the floor's grazing returns, and costs the feet nothing the floor cut does not.
 
+The room kept for that check is bounded, whatever the number of empty frames: one point per
+``room_voxel`` cell (the mean of the returns in it, not whichever came first), at most
+``MAX_ROOM_POINTS`` of them (past that the cell grows until they fit, and ``room_voxel`` records
+the cell used; the 3D check's radius stays), and
+serialised rounded to 0.1 mm (``ROOM_DECIMALS``; a float32's shortest text is not what JSON
+writes). A Mid-360 room's calibration document was 7 MB for 10 empty frames and 20 MB for 400,
+past the server's 16 MiB PUT limit; see docs/calibration.md for the figures now.
+
 Bins should be about one ray apart for a fixed pattern (each ray keeps its own bin) and a little
 finer than a frame's spacing for a non-repeating one (the empty frames together fill them):
 ``for_pattern`` picks them from a profile. The table covers only the rows and columns the empty
@@ -45,6 +53,8 @@ from calibration.background import _as_points, _check_keys, _finite, _frames_lis
 from calibration.errors import CalibrationError
 
 BIN_FACTOR = 0.75
+MAX_ROOM_POINTS = 250_000  # about 6.5 MB of calibration document (26 bytes a point)
+ROOM_DECIMALS = 4  # the room's points are serialised rounded to 0.1 mm (a short decimal in JSON)
 Q10_SIGMAS = 1.2816  # a Gaussian's 10 % quantile is this many standard deviations below its median
 
 
@@ -142,9 +152,9 @@ class SphericalBackground:
         self.spread = spread.reshape(H, W).astype(np.float32)
         self.window = (r0, c0)
         if self.room_radius > 0:
-            keys = np.floor(merged / self.room_voxel).astype(np.int64)
-            _, first = np.unique(keys, axis=0, return_index=True)
-            self._set_room(merged[np.sort(first)].astype(np.float32))
+            room = merged[np.einsum("ij,ij->i", merged, merged) > self.min_range**2].astype(np.float64)
+            self.room_voxel, points = voxel_means(room, self.room_voxel, MAX_ROOM_POINTS)
+            self._set_room(np.round(points, ROOM_DECIMALS).astype(np.float32))  # as to_arrays writes it
         self._update_threshold()
         return self
 
@@ -253,7 +263,8 @@ class SphericalBackground:
             "params": np.array([self.az_bin_deg, self.el_bin_deg, self.margin, self.slope, self.spread_k,
                                 self.quantile, self.neighbourhood, self.min_range, self.room_radius,
                                 self.room_slope, self.room_voxel]),
-            "room_points": np.zeros((0, 3), np.float32) if self.room_points is None else self.room_points,
+            "room_points": (np.zeros((0, 3)) if self.room_points is None
+                            else np.round(self.room_points.astype(np.float64), ROOM_DECIMALS)),
         }
 
     @classmethod
@@ -285,6 +296,21 @@ class SphericalBackground:
             bg._set_room(room)
         bg._update_threshold()
         return bg
+
+
+def voxel_means(points: np.ndarray, voxel: float, max_points: int) -> tuple[float, np.ndarray]:
+    """(voxel used, (M, 3) the mean of the points (N, 3) in each occupied cell), M <= ``max_points``:
+    the cell grows by the square root of the excess (a room is surfaces: cells scale as 1 / voxel^2)
+    until the means fit."""
+    while True:
+        keys = np.floor(points / voxel).astype(np.int64)
+        _, cell, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        if len(counts) <= max_points:
+            break
+        voxel *= 1.05 * np.sqrt(len(counts) / max_points)
+    cell = cell.ravel()
+    means = np.stack([np.bincount(cell, weights=points[:, k]) for k in range(3)], axis=1) / counts[:, None]
+    return float(voxel), means
 
 
 def for_pattern(profile, **params) -> SphericalBackground:
@@ -361,9 +387,17 @@ def ground_for_profile(frames, profile, **ground_params):
     pixels) is reduced to its ray-by-ray median first (``mean_frame``). A depth camera's floor 4-6 m away is
     8-18 cm noisy (2 % at 4 m); averaged over 10 frames, its plane comes out within 0.02 degrees
     and 0.1 cm where the raw frames gave up to 1.3 degrees and 9 cm. The ML-X keeps its tuned raw
-    estimate; the Mid-360 never fires a ray twice."""
+    estimate; the Mid-360 never fires a ray twice. A profile whose noise grows with range (the
+    depth cameras) has its plane refined with each ray weighted by its noise (``range_std``,
+    ``range_std_quadratic`` of ``estimate_ground``): orthogonal least squares let the far floor's
+    noise tilt the D455's plane by 0.35 degrees and move it 1.2 cm."""
     from calibration.ground import estimate_ground
 
+    if getattr(profile, "range_std_quadratic", 0.0) > 0:
+        # noise that grows with range (a depth camera's): each ray weighed by its noise
+        # (calibration.ground.refine_plane_rays); a constant noise keeps orthogonal least squares
+        ground_params.setdefault("range_std", profile.range_std)
+        ground_params.setdefault("range_std_quadratic", profile.range_std_quadratic)
     if profile.pattern in ("rings", "pinhole"):
         try:
             return estimate_ground([mean_frame(frames)], **ground_params)
@@ -396,7 +430,8 @@ def segment_parameters(profile) -> dict:
     spacing = max(profile.angular_spacing_deg())
     if spacing > SPARSE_DEG:
         params.update(eps=float(np.clip(3.0 * 5.0 * np.radians(spacing), DEFAULT_EPS, 0.3)), min_cluster_points=8)
-    noise = float(profile.range_noise_std(4.0))
+    # a pattern estimated from frames (calibration.pattern.EstimatedPattern) has no noise model
+    noise = float(profile.range_noise_std(4.0)) if hasattr(profile, "range_noise_std") else 0.0
     if noise > NOISY_AT_4M:
         params["regrow_radius"] = round(min(noise, 0.1), 3)
     return params
