@@ -91,13 +91,15 @@ def calibrate(srv, sensor, ws, empty, *, ground=True, **background):
 
 
 def precision_recall(document, frames, truths):
+    """Over the returns the segmenter examined (a dense frame is thinned: docs/sensor-profiles.md)."""
     segmenter = Segmenter(Calibration.from_dict(document))
     tp = fp = fn = 0
     for points, truth in zip(frames, truths, strict=True):
-        mask = segmenter.apply(points).foreground
+        result = segmenter.apply(points)
+        mask, examined = result.foreground, result.examined_mask()
         tp += int((mask & truth).sum())
         fp += int((mask & ~truth).sum())
-        fn += int((~mask & truth).sum())
+        fn += int((~mask & truth & examined).sum())
     return tp / max(tp + fp, 1), tp / max(tp + fn, 1), tp
 
 
