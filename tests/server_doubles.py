@@ -95,3 +95,31 @@ def sensor_info(srv, sensor: str) -> dict | None:
 
     r = httpx.get(f"{srv.url}/api/sensors/{sensor}")
     return r.json() if r.status_code == 200 else None
+
+
+class Feeder:
+    """Sends frames (looped, binary, stamped now) to an open ingest socket on a thread until
+    ``stop()``: a sensor streaming at ``hz``."""
+
+    def __init__(self, ws, frames, hz: float = 20.0):
+        self.ws, self.frames, self.hz, self.sent = ws, frames, hz, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        from server.protocol import encode_lidar_frame
+
+        while not self._stop.is_set():
+            try:
+                self.ws.send(encode_lidar_frame(time.time(), self.frames[self.sent % len(self.frames)]))
+            except ConnectionClosed:
+                return
+            self.sent += 1
+            self._stop.wait(1.0 / self.hz)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2)

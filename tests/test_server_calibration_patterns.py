@@ -12,14 +12,13 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import threading
 import time
 from functools import lru_cache
 
 import httpx
 import numpy as np
 import pytest
-from server_doubles import fake_factory, scene, sensor_info, wait_until
+from server_doubles import Feeder, fake_factory, scene, sensor_info, wait_until
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -46,29 +45,6 @@ def mid360():
     return [s.points for s in scans[:N_EMPTY]], [s.points for s in people], [s.foreground for s in people]
 
 
-class Feeder:
-    """Sends frames (looped) to an open ingest socket on a thread until stopped."""
-
-    def __init__(self, ws, frames, hz=40.0):
-        self.ws, self.frames, self.hz, self.sent = ws, frames, hz, 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            try:
-                self.ws.send(encode_lidar_frame(time.time(), self.frames[self.sent % len(self.frames)]))
-            except ConnectionClosed:
-                return
-            self.sent += 1
-            self._stop.wait(1.0 / self.hz)
-
-    def stop(self):
-        self._stop.set()
-        self._thread.join(2)
-
-
 def calibrate(srv, sensor, ws, empty, *, ground=True, **background):
     """Ground from the recent frames (``ground``), then a background capture; the capture's answer."""
     if ground:
@@ -79,7 +55,7 @@ def calibrate(srv, sensor, ws, empty, *, ground=True, **background):
         r = httpx.post(f"{srv.url}/api/sensors/{sensor}/calibration/ground", json={"frames": len(empty)},
                        timeout=30)
         assert r.status_code == 200, r.text
-    feeder = Feeder(ws, empty)
+    feeder = Feeder(ws, empty, hz=40.0)
     try:
         r = httpx.post(f"{srv.url}/api/sensors/{sensor}/calibration/background",
                        json={"frames": len(empty), "timeout_s": 60, **background}, timeout=70)

@@ -15,15 +15,14 @@ import math
 import os
 import re
 import socket
-import threading
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from server_doubles import fake_factory, scene, sensor_info, wait_until
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from server_doubles import Feeder, fake_factory, scene, sensor_info, wait_until
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from calibration.errors import CalibrationError
@@ -432,31 +431,10 @@ def test_hostile_json_frames_get_an_error_and_the_connection_goes_on(tmp_path, s
 # --- 7. one policy for clients that do not read, on every stream ----------------------------------
 
 
-class _Feeder:
-    def __init__(self, ws, frames, hz=20.0):
-        self.ws, self.frames, self.hz, self.sent = ws, frames, hz, 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            try:
-                self.ws.send(_frame(self.frames[self.sent % len(self.frames)]))
-            except ConnectionClosed:
-                return
-            self.sent += 1
-            self._stop.wait(1.0 / self.hz)
-
-    def stop(self):
-        self._stop.set()
-        self._thread.join(2)
-
-
 def test_stream_clients_that_never_read_are_closed_on_every_stream(tmp_path, sc):
     with _server(tmp_path, client_timeout_s=1.0) as srv, _Errors() as errors:
         ingest = connect(f"{srv.ws_url}/ws/lidar/s").__enter__()
-        feeder = _Feeder(ingest, sc.people)
+        feeder = Feeder(ingest, sc.people)
         try:
             assert wait_until(lambda: (sensor_info(srv, "s") or {}).get("frames_processed", 0) >= 2)
             stuck = {}
