@@ -56,6 +56,10 @@ class TrainConfig:
     log_every: int = 25
     ckpt_every: int = 200
     max_minutes: float = 0.0  # stop (with a checkpoint) after this wall time; 0: no limit
+    # Start from these weights (an exported file such as model/weights/movin.pt, or a checkpoint)
+    # when --out has no checkpoint yet: its model config and normaliser, a fresh optimizer and
+    # schedule from step 0 (fine-tuning). A run that has a checkpoint resumes from it instead.
+    init: str = ""
     model: dict = field(default_factory=dict)  # MovinConfig overrides
 
 
@@ -263,6 +267,23 @@ class Trainer:
         return total / T, logs
 
 
+def load_init(path: Path, model_overrides: dict) -> dict:
+    """The weights ``--init`` names (an exported file or a checkpoint), checked: a ``--model.*``
+    override that differs from the file's own config is refused (the weights would not fit)."""
+    if not path.is_file():
+        raise SystemExit(f"movin train: --init {path}: no such file")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - whatever torch cannot read, the file is what is wrong
+        raise SystemExit(f"movin train: --init {path}: cannot be read ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or ck.get("format") != "movin-checkpoint/1" or "normaliser" not in ck:
+        raise SystemExit(f"movin train: --init {path}: not a MOVIN checkpoint or exported weights file")
+    clash = {k: v for k, v in model_overrides.items() if ck["config"].get(k) != v}
+    if clash:
+        raise SystemExit(f"movin train: --init {path}: --model overrides {sorted(clash)} differ from the file's config")
+    return ck
+
+
 def save_checkpoint(path: Path, model: MovinCVAE, norm: Normaliser, extra: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -322,6 +343,10 @@ def train(tcfg: TrainConfig) -> Path:
     cfg = MovinConfig.from_dict(tcfg.model)
     ckpt_path = out / "checkpoint.pt"
     log_path = out / "log.jsonl"
+    init = None
+    if tcfg.init and not ckpt_path.exists():
+        init = load_init(Path(tcfg.init), tcfg.model)
+        cfg = MovinConfig.from_dict(init["config"])
     model = MovinCVAE(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     start, history, norm, wall0 = 0, [], None, 0.0
@@ -332,6 +357,11 @@ def train(tcfg: TrainConfig) -> Path:
         start, history, wall0 = ck["step"], ck.get("history", []), ck.get("wall_seconds", 0.0)
         norm = Normaliser.from_state(ck["normaliser"])
         print(f"train: resumed from {ckpt_path} at step {start}")
+    elif init is not None:
+        model.load_state_dict(init["state_dict"])
+        norm = Normaliser.from_state(init["normaliser"])
+        step_of = init.get("training", {}).get("step", init.get("step"))
+        print(f"train: initialised from {tcfg.init} (its step {step_of}); a new optimizer from step 0")
     if norm is None:
         norm = normaliser_from(cache)
     model.to(device)

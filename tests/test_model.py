@@ -230,6 +230,39 @@ def test_bf16_step_loss_is_within_tolerance_of_fp32(tiny_run):
     assert cos > 0.95
 
 
+def test_train_init_fine_tunes_from_exported_weights(tiny_run, tmp_path):
+    """--init: a new run starts from an exported file's weights and normaliser (its first loss is
+    the trained model's, far below a fresh one's), a fresh schedule from step 0; bad files and
+    clashing --model overrides are refused by name."""
+    import json
+
+    from model.runtime import load_checkpoint
+    from model.train import TrainConfig, export_checkpoint, train
+
+    path, root = tiny_run
+    exported = export_checkpoint(path, tmp_path / "weights.pt") and tmp_path / "weights.pt"
+    common = dict(cache=str(root / "cache"), steps=10, batch=8, rollout=4, lr=1e-4, warmup=1, log_every=10,
+                  ckpt_every=10, threads=1)
+    torch.manual_seed(0)
+    train(TrainConfig(out=str(tmp_path / "fresh"), **common))
+    torch.manual_seed(0)
+    out = train(TrainConfig(out=str(tmp_path / "tuned"), init=str(exported), **common))
+    first = {name: json.loads((tmp_path / name / "log.jsonl").read_text().splitlines()[0])["loss"]
+             for name in ("fresh", "tuned")}
+    assert first["tuned"] < 0.7 * first["fresh"], first
+    tuned, base = load_checkpoint(out), load_checkpoint(path)
+    assert tuned["step"] == 10 and tuned["normaliser"].keys() == base["normaliser"].keys()
+    for k, v in base["normaliser"].items():  # the file's normaliser, not one from this cache
+        np.testing.assert_array_equal(np.asarray(tuned["normaliser"][k]), np.asarray(v))
+    with pytest.raises(SystemExit, match="no such file"):
+        train(TrainConfig(out=str(tmp_path / "x"), init=str(tmp_path / "missing.pt"), **common))
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="junk.pt: cannot be read"):
+        train(TrainConfig(out=str(tmp_path / "y"), init=str(tmp_path / "junk.pt"), **common))
+    with pytest.raises(SystemExit, match="differ from the file's config"):
+        train(TrainConfig(out=str(tmp_path / "z"), init=str(exported), model={"latent": 7}, **common))
+
+
 def test_train_device_is_checked():
     from model.train import resolve_device
 
