@@ -130,6 +130,18 @@ def _ray_ellipsoid(g_origin, g_dirs, e: Ellipsoid) -> np.ndarray:
     return np.where((disc >= 0) & (t > 1e-6), t, np.inf)
 
 
+class ProfileFrame:
+    """One frame of a scan pattern (a ``sim.profiles.SensorProfile``, any pattern) as the sensor
+    ``render`` casts: its rays for that frame and its range limits."""
+
+    def __init__(self, profile, frame: int):
+        self.profile, self.frame = profile, frame
+        self.min_range, self.max_range = profile.min_range, profile.max_range
+
+    def beam_directions(self) -> np.ndarray:
+        return self.profile.directions(self.frame)
+
+
 def render(
     spec: SensorSpec,
     T_world_sensor: np.ndarray,

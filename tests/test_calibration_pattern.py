@@ -24,20 +24,9 @@ ROOM = sy.Room(furniture=(sy.Box((0.8, 0.0, 2.2), (2.2, 0.74, 3.4)),))
 T = sy.sensor_transform(1.2, np.deg2rad(-10.0), np.deg2rad(2.0))
 
 
-class _ProfileFrame:
-    """The synthetic caster's sensor interface for one frame of a profile (any pattern)."""
-
-    def __init__(self, profile, frame):
-        self.profile, self.frame = profile, frame
-        self.min_range, self.max_range = profile.min_range, profile.max_range
-
-    def beam_directions(self):
-        return self.profile.directions(self.frame)
-
-
 def _frames(name, n=3, first=0):
     profile = PROFILES[name]
-    return [sy.render(_ProfileFrame(profile, k), T, ROOM, rng=np.random.default_rng(k), range_noise=0.01,
+    return [sy.render(sy.ProfileFrame(profile, k), T, ROOM, rng=np.random.default_rng(k), range_noise=0.01,
                       dropout=0.01)[0] for k in range(first, first + n)]
 
 

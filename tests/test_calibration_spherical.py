@@ -18,19 +18,8 @@ ROOM = sy.Room(
 T = sy.sensor_transform(1.2, np.deg2rad(-25.0), np.deg2rad(2.0))  # the view's middle (22.5 deg up) at the body
 
 
-class _RosetteFrame:
-    """The synthetic caster's sensor interface for one frame of a time-varying pattern."""
-
-    def __init__(self, profile, frame):
-        self.profile, self.frame = profile, frame
-        self.min_range, self.max_range = profile.min_range, profile.max_range
-
-    def beam_directions(self):
-        return self.profile.directions(self.frame)
-
-
 def _render(frame, people=(), seed=0):
-    return sy.render(_RosetteFrame(MID360, frame), T, ROOM, people, rng=np.random.default_rng(seed),
+    return sy.render(sy.ProfileFrame(MID360, frame), T, ROOM, people, rng=np.random.default_rng(seed),
                      range_noise=0.02, dropout=0.01)
 
 
@@ -138,7 +127,7 @@ def test_a_noisy_depth_camera_floor_from_the_ray_by_ray_mean():
 
     d455 = get_profile("d455")
     T_cam = sy.sensor_transform(1.4, np.deg2rad(-20.0), np.deg2rad(3.0))
-    frames = [sy.render(_RosetteFrame(d455, 0), T_cam, ROOM, rng=np.random.default_rng(k), range_noise=0.05)[0]
+    frames = [sy.render(sy.ProfileFrame(d455, 0), T_cam, ROOM, rng=np.random.default_rng(k), range_noise=0.05)[0]
               for k in range(10)]
     assert len(mean_frame(frames)) == pytest.approx(len(frames[0]), rel=0.01)  # one point a pixel
     ground = ground_for_profile(frames, d455)
