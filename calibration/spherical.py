@@ -333,6 +333,20 @@ def for_pattern(profile, **params) -> SphericalBackground:
     return SphericalBackground(az_bin_deg=max(az, 0.05), el_bin_deg=max(el, 0.05), **params)
 
 
+def calibrate_session(frames, session=None):
+    """Ground + background of empty-room ``frames`` of a simulated session (a
+    ``sim.session_file.SessionFile``, or None): with the background its own profile needs when it
+    names one (``calibrate_for_profile``), else the per-beam model of its sensor spec (files from
+    before profiles, the ML-X)."""
+    if session is not None and "sensor_profile" in session:
+        from sim.profiles import session_profile
+
+        return calibrate_for_profile(frames, session_profile(session.arrays))
+    from calibration.store import calibrate_empty_room
+
+    return calibrate_empty_room(frames, session.sensor if session is not None else None)
+
+
 def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground_params):
     """Ground + background of a sensor profile from its empty-room frames -> ``Calibration``.
 

@@ -85,19 +85,13 @@ def calibrate_and_segment(session: dict, cfg: MovinConfig) -> SessionFrames:
     """The live calibration and segmentation of a simulated session (its arrays, read through the
     one session-file reader, `sim.session_file.SessionFile`)."""
     from calibration.segment import Segmenter
-    from calibration.store import calibrate_empty_room
+    from calibration.spherical import calibrate_session
     from sim.session_file import SessionFile
 
     sf = session if isinstance(session, SessionFile) else SessionFile(session)
     frames = sf.frames()
     n_empty = sf.empty_frames
-    if "sensor_profile" in sf:  # any scan pattern: per-beam for the ML-X grid, spherical bins otherwise
-        from calibration.spherical import calibrate_for_profile
-        from sim.profiles import session_profile
-
-        calibration = calibrate_for_profile(frames[:n_empty], session_profile(sf.arrays))
-    else:
-        calibration = calibrate_empty_room(frames[:n_empty], sf.sensor)
+    calibration = calibrate_session(frames[:n_empty], sf)
     seg = Segmenter(calibration)
     clip_frames = frames[n_empty:]
     sampled = np.zeros((len(clip_frames), cfg.n_points, 3), np.float32)

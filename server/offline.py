@@ -100,15 +100,9 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         return src.calibration
     if src.empty_frames <= 0:
         raise ValueError("the input has no empty-room frames to calibrate from: pass --calibration FILE")
-    if src.session is not None and "sensor_profile" in src.session:  # any scan pattern (sim.profiles)
-        from calibration.spherical import calibrate_for_profile
-        from sim.profiles import session_profile
+    from calibration.spherical import calibrate_session
 
-        return calibrate_for_profile(src.frames[: src.empty_frames], session_profile(src.session.arrays))
-    spec = src.session.sensor if src.session is not None else None
-    from calibration.store import calibrate_empty_room
-
-    return calibrate_empty_room(src.frames[: src.empty_frames], spec)
+    return calibrate_session(src.frames[: src.empty_frames], src.session)  # any scan pattern (sim.profiles)
 
 
 # ---- the tracker, frame by frame ------------------------------------------------------------
