@@ -141,8 +141,9 @@ def resolve_profile(name: str | None):
     known ones otherwise."""
     if name is None:
         return None
-    from sim.profiles import PROFILES
+    from sim.profiles import get_profile
 
-    if name not in PROFILES:
-        raise CalibrationError(f"unknown sensor profile {str(name)[:64]!r}; known: {', '.join(PROFILES)}")
-    return PROFILES[name]
+    try:
+        return get_profile(str(name))
+    except ValueError as e:
+        raise CalibrationError(str(e)) from None

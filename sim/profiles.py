@@ -268,7 +268,7 @@ def get_profile(name: str | SensorProfile | None) -> SensorProfile:
     if name is None:
         name = DEFAULT_PROFILE
     if name not in PROFILES:
-        raise ValueError(f"unknown sensor profile {name!r}; known: {', '.join(PROFILES)}")
+        raise ValueError(f"unknown sensor profile {str(name)[:64]!r}; known: {', '.join(PROFILES)}")
     return PROFILES[name]
 
 
