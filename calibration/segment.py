@@ -38,6 +38,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from calibration.background import squared_ranges
 from calibration.errors import CalibrationError
 from calibration.thinning import in_wedge, stride, wedge_normals
 
@@ -83,6 +84,7 @@ class SegmentConfig:
     max_cluster_points: int = 4000
     max_returns: int = 12000  # a larger frame is thinned (0: never); above the ML-X grid (10,752 rays)
     roi_returns: int = 3000  # at most this many more, around where the person is
+    follow_returns: int = 6000  # while a person is followed, the stride takes at most this many (0: max_returns)
     roi_pad: float = 0.2  # m: the person's box and wedge grow by this for those
     regrow_radius: float = 0.0  # m: returns this near the person join it (0: off; see Segmenter._regrow)
     seed: int = 0
@@ -116,7 +118,8 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
     "max_width": (0.1, 10.0), "max_jump": (0.01, 10.0), "lost_after": (0, 100000), "merge_gap": (0.0, 5.0),
     "nb_neighbors": (0, 1000), "std_ratio": (0.1, 100.0), "cluster_voxel": (0.0, 1.0),
     "max_reps": (1, 1000000), "max_cluster_points": (1, 10000000), "seed": (0, 2**63 - 1),
-    "max_returns": (0, 100000000), "roi_returns": (0, 100000000), "roi_pad": (0.0, 2.0),
+    "max_returns": (0, 100000000), "roi_returns": (0, 100000000), "follow_returns": (0, 100000000),
+    "roi_pad": (0.0, 2.0),
     "regrow_radius": (0.0, 1.0),
 }
 
@@ -206,7 +209,7 @@ class Segmenter:
         with np.errstate(invalid="ignore", over="ignore"):
             # (R (3, M)).T: numpy's (M, 3) @ (3, 3) takes a path several times slower
             world_points = (self._R.T @ s_points.T).T + self._t  # (M, 3)
-            r2 = np.einsum("ij,ij->i", s_points, s_points)  # (M,) non-finite iff a coordinate is
+            r2 = squared_ranges(s_points)  # (M,) non-finite iff a coordinate is
         ok = np.isfinite(r2) & (r2 > 0)
         background = self.calibration.background
         if background is None:
@@ -230,26 +233,11 @@ class Segmenter:
         c = self.config
         n = len(s_points)
         k = stride(n, c.max_returns)
-        look = None  # frame index of each examined return (None: return i is row i)
-        tracked = False
         if k == 1:
+            look, tracked = None, False  # look: the frame index of each examined return (None: row i is return i)
             world_points, ok, candidate = self._candidates(s_points)
         else:  # a dense frame: every k-th return, and around where the person was (calibration.thinning)
-            look, s_look = np.arange(0, n, k), s_points[::k]
-            if self._s_wedge is not None and self._frames_since_seen < c.lost_after:
-                fine = self._in_wedge(s_points, k, self._s_wedge)
-                look, s_look = np.concatenate([look, fine]), np.concatenate([s_look, s_points[fine]])
-                tracked = True
-            world_points, ok, candidate = self._candidates(s_look)
-            if not tracked and c.roi_returns > 0 and candidate.any():
-                # no person to follow: the stride's candidates are seeds, and the returns between
-                # them and their stride neighbours are examined too (a far person on a 360-degree
-                # sensor is a dozen stride returns, too few to be a plausible cluster alone)
-                fine = _gaps(np.flatnonzero(candidate), k, n, c.roi_returns)
-                if len(fine):
-                    w_fine, ok_fine, candidate_fine = self._candidates(s_points[fine])
-                    look, world_points = np.concatenate([look, fine]), np.concatenate([world_points, w_fine])
-                    ok, candidate = np.concatenate([ok, ok_fine]), np.concatenate([candidate, candidate_fine])
+            look, world_points, ok, candidate, tracked = self._examine(s_points, k)
         n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
         if n_invalid == len(ok):
@@ -269,16 +257,9 @@ class Segmenter:
         if k > 1:
             g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
             if not tracked and g_normals is not None and len(index) < c.n_points and c.roi_returns > 0:
-                fine = self._in_wedge(s_points, k, g_normals @ self._R.T)
-                if len(fine):
-                    w_fine, ok_fine, candidate = self._candidates(s_points[fine])
-                    lo, hi = world_points[index].min(axis=0) - c.roi_pad, world_points[index].max(axis=0) + c.roi_pad
-                    with np.errstate(invalid="ignore"):
-                        candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
-                    index = np.concatenate([index, len(look) + np.flatnonzero(candidate)])
-                    look, world_points = np.concatenate([look, fine]), np.concatenate([world_points, w_fine])
-                    ok = np.concatenate([ok, ok_fine])
-                    g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
+                look, world_points, ok, index = self._grow_in_wedge(s_points, k, g_normals, look, world_points, ok,
+                                                                    index)
+                g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
             self._s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
         if c.regrow_radius > 0:
             index = np.concatenate([index, self._regrow(world_points, index, ok)])
@@ -304,7 +285,49 @@ class Segmenter:
             centroid=centroid, examined=look,
         )
 
-    def _in_wedge(self, s_points: np.ndarray, k: int, s_normals: np.ndarray) -> np.ndarray:
+    def _examine(self, s_points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """(frame indices (M,), world points (M, 3), valid (M,), candidate (M,), tracked) of the
+        returns a thinned frame examines: every k-th, then the wedge around the person followed
+        (tracked), or the stride candidates' gaps when no one is followed."""
+        c = self.config
+        n = len(s_points)
+        if self._s_wedge is not None and self._frames_since_seen < c.lost_after:
+            # the wedge holds the person; the stride only watches the rest of the room
+            k = max(k, stride(n, c.follow_returns))
+            look, s_look = np.arange(0, n, k), s_points[::k]
+            fine = self._in_wedge(s_points, k, self._s_wedge, s_look)
+            return np.concatenate([look, fine]), *self._candidates(np.concatenate([s_look, s_points[fine]])), True
+        look, s_look = np.arange(0, n, k), s_points[::k]
+        world_points, ok, candidate = self._candidates(s_look)
+        if c.roi_returns > 0 and candidate.any():
+            # no person to follow: the stride's candidates are seeds, and the returns between
+            # them and their stride neighbours are examined too (a far person on a 360-degree
+            # sensor is a dozen stride returns, too few to be a plausible cluster alone)
+            fine = _gaps(np.flatnonzero(candidate), k, n, c.roi_returns)
+            if len(fine):
+                parts = zip((look, world_points, ok, candidate), (fine, *self._candidates(s_points[fine])))
+                look, world_points, ok, candidate = (np.concatenate(pair) for pair in parts)
+        return look, world_points, ok, candidate, False
+
+    def _grow_in_wedge(self, s_points, k, g_normals, look, world_points, ok, index):
+        """A person found with fewer returns than the network takes, on a frame that followed no
+        one: their wedge's candidates inside their box grown by ``roi_pad`` join them. Returns
+        (look, world_points, ok, index) with those returns appended."""
+        c = self.config
+        fine = self._in_wedge(s_points, k, g_normals @ self._R.T)
+        if not len(fine):
+            return look, world_points, ok, index
+        w_fine, ok_fine, candidate = self._candidates(s_points[fine])
+        person = world_points[index]
+        lo, hi = person.min(axis=0) - c.roi_pad, person.max(axis=0) + c.roi_pad
+        with np.errstate(invalid="ignore"):
+            candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
+        index = np.concatenate([index, len(look) + np.flatnonzero(candidate)])
+        return (np.concatenate([look, fine]), np.concatenate([world_points, w_fine]), np.concatenate([ok, ok_fine]),
+                index)
+
+    def _in_wedge(self, s_points: np.ndarray, k: int, s_normals: np.ndarray,
+                  s_stride: np.ndarray | None = None) -> np.ndarray:
         """Frame indices of returns in the wedge ``s_normals`` (2, 3, sensor frame) that the
         stride ``k`` does not take: at most ``roi_returns``, evenly spaced.
 
@@ -313,14 +336,15 @@ class Segmenter:
         k - 1 returns after each one in the wedge and after the one before it: in a frame sent in
         ray order (ring by ring, image row by row, as the drivers of such dense sensors send
         them) the wedge's returns lie between those. Either way at most twice the budget of them
-        is gathered and tested.
+        is gathered and tested. ``s_stride`` may pass ``s_points[::k]`` when the caller has it.
         """
         n = len(s_points)
         if n <= ORDERED_ABOVE * self.config.max_returns:
             fine = np.flatnonzero(in_wedge(s_points, s_normals))
             fine = fine[fine % k != 0]
             return fine[:: stride(len(fine), self.config.roi_returns)]
-        fine = _gaps(np.flatnonzero(in_wedge(s_points[::k], s_normals)), k, n, 2 * self.config.roi_returns)
+        s_stride = s_points[::k] if s_stride is None else s_stride
+        fine = _gaps(np.flatnonzero(in_wedge(s_stride, s_normals)), k, n, 2 * self.config.roi_returns)
         fine = fine[in_wedge(s_points[fine], s_normals)]
         return fine[:: stride(len(fine), self.config.roi_returns)]
 

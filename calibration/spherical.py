@@ -51,6 +51,7 @@ from scipy import ndimage
 
 from calibration.background import _as_points, _check_keys, _finite, _frames_list
 from calibration.errors import CalibrationError
+from model.angles import atan2
 
 BIN_FACTOR = 0.75
 MAX_ROOM_POINTS = 250_000  # about 6.5 MB of calibration document (26 bytes a point)
@@ -194,23 +195,29 @@ class SphericalBackground:
         if p.ndim != 2 or p.shape[1] != 3:
             raise CalibrationError(f"frame has shape {p.shape}, expected (N, 3) points")
         x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        H, W = self._cut2.shape
+        k = np.float32(180.0 / np.pi)
         with np.errstate(invalid="ignore", over="ignore"):
             h2 = x * x + y * y
             r2 = h2 + z * z
             # NaN rows compare False; (0, 0, 0) and too-near returns are not measurements
             ok = (r2 > np.float32(self.min_range**2)) & (r2 < np.float32(np.inf))
-            az = np.arctan2(y, x)
-            el = np.arctan2(z, np.sqrt(h2))
-        k = np.float32(180.0 / np.pi)
-        H, W = self._cut2.shape
-        col = np.floor((az * k + np.float32(180.0)) * np.float32(1.0 / self.az_bin_deg))
-        row = np.floor((el * k + np.float32(90.0)) * np.float32(1.0 / self.el_bin_deg))
-        col = np.where(ok, col, 0).astype(np.int64) % self.n_az - self.window[1]
-        row = np.where(ok, row, 0).astype(np.int64) - self.window[0]
-        inside = ok & (row >= 0) & (row < H) & (col >= 0) & (col < W)
+            # bins in float32 (exact integers below 2^24) and gathers without masks: a masked
+            # gather or integer modulo per return cost as much as the two angles
+            # (model.angles.atan2: a quarter of numpy's arctan2's cost, within 3.1e-7 rad)
+            col = np.floor((atan2(y, x) * k + np.float32(180.0)) * np.float32(1.0 / self.az_bin_deg))
+            # the azimuth wraps: +pi is the first column's, and float32's -pi (a hair below -pi) the last's
+            col += ((col < 0) * np.float32(self.n_az)) - ((col >= self.n_az) * np.float32(self.n_az))
+            col -= np.float32(self.window[1])
+            row = np.floor((atan2(z, np.sqrt(h2)) * k + np.float32(90.0)) * np.float32(1.0 / self.el_bin_deg))
+            row -= np.float32(self.window[0])
+            inside = ok & (row >= 0) & (row < H) & (col >= 0) & (col < W)
+            flat = row * np.float32(W) + col
+        outside = ~inside
+        flat[outside] = 0
+        cut2 = self._cut2.ravel().take(flat.astype(np.int32))
         # Outside the window the empty room had no returns at all: no background there.
-        cut2 = np.full(len(p), np.inf, dtype=np.float32)
-        cut2[inside] = self._cut2[row[inside], col[inside]]
+        cut2[outside] = np.inf
         return self._away_from_room(p, ok & (r2 < cut2))
 
     def _away_from_room(self, p: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -49,13 +49,19 @@ def wedge_normals(g_points: np.ndarray, g_origin: np.ndarray, pad: float) -> np.
 
     A point w is inside when ``normals @ (w - g_origin) >= 0`` for both rows (``in_wedge``).
     """
-    d = g_points[:, [0, 2]].astype(np.float64) - np.asarray(g_origin, dtype=np.float64)[[0, 2]]  # (M, 2) x, z
-    reach = np.hypot(d[:, 0], d[:, 1])
-    if not len(d) or reach.min() <= pad:
+    origin = np.asarray(g_origin, dtype=np.float32)
+    dx = np.asarray(g_points[:, 0], dtype=np.float32) - origin[0]  # (M,) world x, z from the sensor
+    dz = np.asarray(g_points[:, 2], dtype=np.float32) - origin[2]
+    if not len(dx):
         return None
-    centre = np.arctan2(d[:, 1].mean(), d[:, 0].mean())
-    rel = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - centre)))  # (M,) in (-pi, pi]
-    margin = np.arcsin(np.clip(pad / reach, 0.0, 1.0))  # (M,) the pad seen from the sensor
+    reach = np.sqrt(dx * dx + dz * dz)
+    if reach.min() <= pad:
+        return None
+    cx, cz = float(dx.sum()) / len(dx), float(dz.sum()) / len(dz)  # the mean (np.mean's overhead is 10 µs)
+    centre = float(np.arctan2(cz, cx))
+    # each point's azimuth relative to the centre's, in (-pi, pi]: the angle of (d . c, c x d)
+    rel = np.arctan2(cx * dz - cz * dx, cx * dx + cz * dz)  # (M,) float32
+    margin = np.arcsin(np.minimum(pad / reach, 1.0))  # (M,) the pad seen from the sensor
     a1, a2 = centre + float((rel - margin).min()), centre + float((rel + margin).max())
     if a2 - a1 >= np.pi:
         return None

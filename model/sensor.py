@@ -18,6 +18,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from model.angles import atan2
+
 
 @dataclass(frozen=True)
 class SensorSpec:
@@ -51,18 +53,20 @@ class SensorSpec:
     def beam_index(self, s_points: np.ndarray) -> np.ndarray:
         """Beam index (N,) int64 of each return (N, 3) in the sensor frame; -1 outside the grid."""
         # float32 is ample (a beam is 0.6 degrees wide) and halves the cost on a live frame.
+        # model.angles.atan2: a quarter of numpy's arctan2's cost, within 3.1e-7 rad of it.
         s_points = np.asarray(s_points, dtype=np.float32).reshape(-1, 3)
         x, y, z = s_points[:, 0], s_points[:, 1], s_points[:, 2]
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            az = np.arctan2(y, x)
-            el = np.arctan2(z, np.hypot(x, y))
+            az = atan2(y, x)
+            el = atan2(z, np.sqrt(x * x + y * y))
             col = np.floor((az * np.float32(1 / np.radians(self.h_fov_deg)) + np.float32(0.5)) * np.float32(self.cols))
             row = np.floor((np.float32(0.5) - el * np.float32(1 / np.radians(self.v_fov_deg))) * np.float32(self.rows))
-        ok = np.isfinite(col) & np.isfinite(row)
-        ok &= (col >= 0) & (col < self.cols) & (row >= 0) & (row < self.rows)
-        index = np.full(len(s_points), -1, dtype=np.int64)
-        index[ok] = row[ok].astype(np.int64) * self.cols + col[ok].astype(np.int64)
-        return index
+            ok = (col >= 0) & (col < self.cols) & (row >= 0) & (row < self.rows)  # NaN compares False
+            # row * cols + col is exact in float32 (below 2^24); gathering and assigning through the
+            # mask instead (index[ok] = row[ok] ...) was measured to cost more than the rest together
+            flat = row * np.float32(self.cols) + col
+        flat[~ok] = -1
+        return flat.astype(np.int64)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
