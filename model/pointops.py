@@ -62,17 +62,7 @@ def ball_query(
     """
     d2 = np.sum((centroids[:, None, :] - points[None, :, :]) ** 2, axis=-1)  # (S, N)
     d2 = np.where(valid[None, :], d2, np.inf)
-    kk = min(k, points.shape[0])
-    near = np.argpartition(d2, kk - 1, axis=1)[:, :kk]  # (S, K) unordered
-    near_d = np.take_along_axis(d2, near, axis=1)
-    order = np.argsort(near_d, axis=1, kind="stable")
-    near = np.take_along_axis(near, order, axis=1)
-    near_d = np.take_along_axis(near_d, order, axis=1)
-    inside = near_d <= radius * radius
-    out = np.where(inside, near, near[:, :1])
-    if kk < k:
-        out = np.concatenate([out, np.repeat(out[:, :1], k - kk, axis=1)], axis=1)
-    return out.astype(np.int64)
+    return _ball_d2(d2, radius, k)
 
 
 def ball_query_naive(
@@ -89,25 +79,65 @@ def ball_query_naive(
 
 
 def _pairwise_d2(points: np.ndarray) -> np.ndarray:
+    """(V, V) squared distances, |p|^2 + |q|^2 - 2 p.q clamped at 0, zero diagonal.
+
+    In place where the old three temporaries were: the same operations in the same order, so the
+    same bits (the samplings downstream compare distances exactly).
+    """
     sq = np.sum(points * points, axis=1)
-    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (points @ points.T), 0.0)
+    gram = points @ points.T
+    gram *= 2.0
+    d2 = sq[:, None] + sq[None, :]
+    d2 -= gram
+    np.maximum(d2, 0.0, out=d2)
     np.fill_diagonal(d2, 0.0)
     return d2
 
 
 def _fps_d2(d2: np.ndarray, n_samples: int) -> np.ndarray:
-    out = np.zeros(n_samples, dtype=np.int64)
+    out = [0] * n_samples
     dist = np.full(len(d2), np.inf)
     current = 0
+    minimum, argmax = np.minimum, dist.argmax
     for s in range(n_samples):
         out[s] = current
-        np.minimum(dist, d2[current], out=dist)
-        current = int(dist.argmax())
-    return out
+        minimum(dist, d2[current], out=dist)
+        current = int(argmax())
+    return np.array(out, dtype=np.int64)
 
 
 def _ball_d2(rows: np.ndarray, radius: float, k: int) -> np.ndarray:
-    """rows (S, V) squared distances -> (S, K) column indices, as `ball_query`."""
+    """rows (S, V) squared distances (inf: not a candidate) -> (S, K) column indices, as `ball_query`.
+
+    Only the pairs inside the balls are sorted (about K a row, not V), all rows in one argsort of
+    the key 2 row + d / r^2 (rows apart, and in a row the key never reorders two
+    distances, it can only make them equal). A tie in that key, or a row with nothing inside,
+    goes to `_ball_d2_partition`, the per-row selection this replaced, so that ties resolve as
+    they always did (a float16 cache has them; live float32 clouds practically never).
+    """
+    S, V = rows.shape
+    r2 = radius * radius
+    flat = rows.ravel()
+    inside = np.flatnonzero(flat <= r2)  # row-major: row by row
+    row = inside // V
+    key = 2.0 * row + flat[inside] * (1.0 / r2) if r2 > 0 else 2.0 * row
+    order = np.argsort(key)
+    key = key[order]
+    counts = np.bincount(row, minlength=S)
+    if len(inside) == 0 or not counts.all() or (key[1:] == key[:-1]).any():
+        return _ball_d2_partition(rows, radius, k)
+    inside, row = inside[order], row[order]
+    col = inside - row * V
+    starts = np.cumsum(counts) - counts  # (S,) each row's first, its nearest
+    rank = np.arange(len(inside)) - starts[row]
+    keep = rank < k
+    out = np.repeat(col[starts][:, None], k, axis=1)  # (S, K) padded with the nearest
+    out[row[keep], rank[keep]] = col[keep]
+    return out
+
+
+def _ball_d2_partition(rows: np.ndarray, radius: float, k: int) -> np.ndarray:
+    """`_ball_d2` by a K-selection over every column of each row (ties: as argpartition leaves them)."""
     kk = min(k, rows.shape[1])
     near = np.argpartition(rows, kk - 1, axis=1)[:, :kk]
     near_d = np.take_along_axis(rows, near, axis=1)
@@ -117,7 +147,7 @@ def _ball_d2(rows: np.ndarray, radius: float, k: int) -> np.ndarray:
     out = np.where(near_d <= radius * radius, near, near[:, :1])
     if kk < k:
         out = np.concatenate([out, np.repeat(out[:, :1], k - kk, axis=1)], axis=1)
-    return out
+    return out.astype(np.int64)
 
 
 def precompute_groups(
@@ -138,8 +168,9 @@ def precompute_groups(
                 "c2": np.zeros(s2, np.int64), "g2": np.zeros((s2, k2), np.int64)}
     d2 = _pairwise_d2(points[idx].astype(np.float64))  # (V, V)
     c1_local = _fps_d2(d2, s1)  # (S1,) into the valid points
-    g1 = idx[_ball_d2(d2[c1_local], r1, k1)]  # (S1, K1) into all points
-    d2c = d2[np.ix_(c1_local, c1_local)]  # (S1, S1)
+    rows = d2[c1_local]  # (S1, V)
+    g1 = idx[_ball_d2(rows, r1, k1)]  # (S1, K1) into all points
+    d2c = rows[:, c1_local]  # (S1, S1)
     c2 = _fps_d2(d2c, s2)
     g2 = _ball_d2(d2c[c2], r2, k2)
     return {"c1": idx[c1_local], "g1": g1, "c2": c2, "g2": g2}

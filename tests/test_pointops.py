@@ -64,3 +64,34 @@ def test_groups_agree_with_the_per_layer_ops():
     np.testing.assert_allclose(d_fast, d_ref, atol=1e-9)
     p1 = pts[c1]
     np.testing.assert_array_equal(g["c2"], farthest_point_sample(p1, np.ones(64, bool), 16))
+
+
+@pytest.mark.parametrize("radius, k", [(0.15, 16), (0.35, 8), (0.05, 4), (10.0, 16), (0.3, 300)])
+def test_ball_d2_agrees_with_the_per_row_selection(radius, k):
+    from model.pointops import _ball_d2, _ball_d2_partition, _fps_d2, _pairwise_d2
+
+    pts = rng.normal(size=(200, 3)) * 0.3
+    d2 = _pairwise_d2(pts)
+    rows = d2[_fps_d2(d2, 64)]
+    np.testing.assert_array_equal(_ball_d2(rows, radius, k), _ball_d2_partition(rows, radius, k))
+
+
+def test_ball_d2_ties_resolve_as_the_per_row_selection():
+    from model.pointops import _ball_d2, _ball_d2_partition, _pairwise_d2
+
+    pts = np.round(rng.normal(size=(120, 3)) * 0.3, 1)  # a coarse grid: duplicates and equal distances
+    d2 = _pairwise_d2(pts)
+    np.testing.assert_array_equal(_ball_d2(d2[:40], 0.3, 8), _ball_d2_partition(d2[:40], 0.3, 8))
+    far = np.full((2, 5), np.inf)
+    far[:, 0] = [1.0, 2.0]  # nothing inside: padded with the nearest
+    assert _ball_d2(far, 0.5, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
+
+
+def test_pairwise_d2_is_the_expanded_formula_bit_for_bit():
+    from model.pointops import _pairwise_d2
+
+    pts = rng.normal(size=(50, 3))
+    sq = np.sum(pts * pts, axis=1)
+    want = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (pts @ pts.T), 0.0)
+    np.fill_diagonal(want, 0.0)
+    np.testing.assert_array_equal(_pairwise_d2(pts), want)
