@@ -13,17 +13,22 @@ carry the body's dimensions: bone lengths are read off them (`offsets_from_local
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from model.config import LOCAL_JOINTS
-from model.kinematics import fk_positions_from_matrices, forward_kinematics
+from model.kinematics import fk_positions_floats, fk_tree, forward_kinematics
 from model.pose import HIPS, local_translations
 from model.rotations import (
     axis_angle_from_quat,
     matrix_from_quat,
     matrix_from_sixd,
+    matrix_from_sixd_floats,
     quat_apply,
+    quat_apply_floats,
     quat_from_matrix,
+    quat_from_matrix_floats,
     quat_inv,
     quat_mul,
     sixd_from_matrix,
@@ -95,7 +100,78 @@ def decode_pose(
     skeleton: Skeleton, g: np.ndarray, x: np.ndarray, centroid: np.ndarray
 ) -> dict[str, np.ndarray]:
     """One frame's g (17,), x (20, 15) -> root_position (3,), rotations (J, 4), offsets (J, 3),
-    contacts (2,), positions (J, 3)."""
+    contacts (2,), positions (J, 3). (`PoseDecoder` keeps the skeleton's constants between frames.)"""
+    return PoseDecoder(skeleton)(g, x, centroid)
+
+
+_IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+
+class PoseDecoder:
+    """`decode_pose` for one skeleton: ``PoseDecoder(skeleton)(g, x, centroid)``, the live path's.
+
+    One frame is 21 rotations and 22 joints, so it runs joint by joint on Python floats (the
+    `*_floats` functions of `model.rotations`, `model.kinematics.fk_positions_floats`), with the
+    skeleton's rest directions found once here; `decode_pose_naive` is the numpy reference.
+    """
+
+    def __init__(self, skeleton: Skeleton):
+        self.skeleton = skeleton
+        self._tree = fk_tree(skeleton.parents)
+        self._local = LOCAL_INDEX.tolist()
+        slot = {j: k for k, j in enumerate(self._local)}
+        rest = skeleton.offsets[LOCAL_INDEX]
+        norms = np.linalg.norm(rest, axis=-1)
+        ok = norms > 1e-9
+        dirs = np.zeros_like(rest)
+        dirs[ok] = rest[ok] / norms[ok, None]  # as offsets_from_local divides, before the length
+        parents = skeleton.parents.tolist()
+        # per local joint: its parent's slot in x (-1: the pelvis, the character origin), its rest
+        # direction, or None where the rest offset is zero and the skeleton's is kept
+        self._bones = [(slot.get(parents[j], -1), tuple(dirs[k].tolist()) if ok[k] else None)
+                       for k, j in enumerate(self._local)]
+        self._offsets = skeleton.offsets.tolist()
+
+    def __call__(self, g: np.ndarray, x: np.ndarray, centroid: np.ndarray) -> dict[str, np.ndarray]:
+        gl, xl = g.tolist(), x.tolist()
+        cx, cy, cz = np.asarray(centroid, dtype=np.float64).tolist()
+        root = (gl[0] + cx * 1.0, gl[1] + cy * 0.0, gl[2] + cz * 1.0)
+        J = len(self._offsets)
+        mats = [_IDENTITY] * J  # local rotation matrices, row-major
+        try:
+            mats[HIPS] = matrix_from_sixd_floats(gl[3:9])
+            for k, j in enumerate(self._local):
+                mats[j] = matrix_from_sixd_floats(xl[k][3:9])
+        except ZeroDivisionError:  # a zero 6D column: the reference's NaNs, as it gives them
+            return decode_pose_naive(self.skeleton, g, x, centroid)
+        rotations = [quat_from_matrix_floats(m) for m in mats]
+        offsets = list(self._offsets)
+        for k, (j, (parent, direction)) in enumerate(zip(self._local, self._bones)):
+            if direction is None:
+                continue
+            cx, cy, cz = xl[k][:3]
+            px, py, pz = xl[parent][:3] if parent >= 0 else (0.0, 0.0, 0.0)
+            dx, dy, dz = cx - px, cy - py, cz - pz
+            length = math.sqrt(dx * dx + dy * dy + dz * dz)
+            offsets[j] = (direction[0] * length, direction[1] * length, direction[2] * length)
+        # joint_Root (identity) on the floor under the pelvis: the wire form (model.pose).
+        l_trans = list(offsets)
+        hx, hy, hz = quat_apply_floats(rotations[0], offsets[HIPS])
+        l_trans[0] = (root[0] - hx, root[1] - hy, root[2] - hz)
+        positions = fk_positions_floats(self._tree, l_trans, mats)
+        return {
+            "root_position": np.array(root),
+            "rotations": np.array(rotations),
+            "offsets": np.array(offsets),
+            "contacts": np.array([min(max(c, 0.0), 1.0) for c in gl[15:17]]),
+            "positions": np.array(positions),
+        }
+
+
+def decode_pose_naive(
+    skeleton: Skeleton, g: np.ndarray, x: np.ndarray, centroid: np.ndarray
+) -> dict[str, np.ndarray]:
+    """`decode_pose` in whole-array numpy: the reference `PoseDecoder` is tested against."""
     root_pos = g[:3] + centroid * np.array([1.0, 0.0, 1.0])
     J = len(BANDAI_JOINTS)
     mats = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()  # (J, 3, 3) local rotation matrices
@@ -106,7 +182,7 @@ def decode_pose(
     offsets = offsets_from_local(skeleton, x[:, :3].astype(np.float64))
     # joint_Root (identity) on the floor under the pelvis: the wire form (model.pose).
     l_trans = local_translations(root_pos, rotations, offsets, root="floor")
-    positions = fk_positions_from_matrices(skeleton.parents, l_trans, mats)
+    positions, _ = forward_kinematics(skeleton.parents, l_trans, rotations)
     return {
         "root_position": root_pos,
         "rotations": rotations,

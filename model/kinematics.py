@@ -73,36 +73,46 @@ def fk_positions_from_matrices(parents, l_translations: np.ndarray, l_matrices: 
     """Global joint positions (J, 3) of one pose from local 3x3 rotation matrices (J, 3, 3).
 
     The live path's FK (decode, smoothing): positions only, no global rotations to convert back.
-    Joints of the same depth are done together, so the loop runs once per level of the tree.
+    Runs on Python floats (`fk_positions_floats`): on one pose numpy's per-call cost is most of
+    the time. `forward_kinematics` is the reference it is tested against.
     """
-    levels = _levels(tuple(int(p) for p in parents))
-    g_pos = np.empty((len(l_matrices), 3))
-    g_mat = np.empty_like(l_matrices)
-    for joints, parent in levels:
-        if parent is None:
-            g_pos[joints], g_mat[joints] = l_translations[joints], l_matrices[joints]
-        else:
-            pm = g_mat[parent]
-            g_pos[joints] = g_pos[parent] + np.einsum("jab,jb->ja", pm, l_translations[joints])
-            g_mat[joints] = pm @ l_matrices[joints]
+    m = np.asarray(l_matrices, dtype=np.float64)
+    g_pos = fk_positions_floats(fk_tree(parents), np.asarray(l_translations, dtype=np.float64).tolist(),
+                                m.reshape(len(m), 9).tolist())
+    return np.array(g_pos)
+
+
+def fk_positions_floats(tree: tuple, l_translations: list, l_matrices: list) -> list:
+    """`fk_positions_from_matrices` on Python floats: tree from `fk_tree(parents)`, l_translations
+    J (x, y, z), l_matrices J 9-sequences (row-major) -> J (x, y, z) global positions."""
+    parents, has_children = tree
+    g_pos: list = [None] * len(parents)
+    g_mat: list = [None] * len(parents)
+    for j, p in enumerate(parents):
+        if p < 0:
+            g_pos[j], g_mat[j] = tuple(l_translations[j]), l_matrices[j]
+            continue
+        a, b, c, d, e, f, g, h, i = g_mat[p]
+        px, py, pz = g_pos[p]
+        tx, ty, tz = l_translations[j]
+        g_pos[j] = (px + (a * tx + b * ty + c * tz), py + (d * tx + e * ty + f * tz), pz + (g * tx + h * ty + i * tz))
+        if has_children[j]:  # a leaf's global rotation is never used
+            A, B, C, D, E, F, G, H, I = l_matrices[j]
+            g_mat[j] = (a * A + b * D + c * G, a * B + b * E + c * H, a * C + b * F + c * I,
+                        d * A + e * D + f * G, d * B + e * E + f * H, d * C + e * F + f * I,
+                        g * A + h * D + i * G, g * B + h * E + i * H, g * C + h * F + i * I)
     return g_pos
 
 
-_LEVELS: dict[tuple[int, ...], list] = {}
+_TREES: dict[tuple[int, ...], tuple] = {}
 
 
-def _levels(parents: tuple[int, ...]) -> list:
-    """[(joints (K,), their parents (K,) or None for roots)] by depth, for a parents tuple."""
-    if parents not in _LEVELS:
-        depth = []
-        for p in parents:
-            depth.append(0 if p < 0 else depth[p] + 1)
-        out = []
-        for d in range(max(depth) + 1):
-            joints = np.array([j for j in range(len(parents)) if depth[j] == d])
-            out.append((joints, None if d == 0 else np.array([parents[j] for j in joints])))
-        _LEVELS[parents] = out
-    return _LEVELS[parents]
+def fk_tree(parents) -> tuple:
+    """(parents as ints, whether each joint has a child), cached per parents tuple."""
+    key = tuple(int(p) for p in parents)
+    if key not in _TREES:
+        _TREES[key] = (key, tuple(j in set(key) for j in range(len(key))))
+    return _TREES[key]
 
 
 def local_from_global_rotations(parents: np.ndarray, g_rotations: np.ndarray) -> np.ndarray:

@@ -8,6 +8,8 @@ read left to right. Every function takes arrays of any leading shape (...).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
@@ -269,3 +271,81 @@ def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle (radians) of the rotation between two quaternions."""
     d = np.abs(np.sum(a * b, axis=-1))
     return 2 * np.arccos(np.clip(d, -1.0, 1.0))
+
+
+# --- One rotation on Python floats ---------------------------------------------------------------
+# The live path turns one pose a frame, 22 joints: there numpy's per-call cost (microseconds)
+# outweighs the arithmetic, and these tuple-in, tuple-out twins of the functions above run
+# joint by joint on floats instead. Matrices are 9-tuples, row-major. They do the same
+# operations in the same order as the array versions, which are the references they are tested
+# against (same bits but for the last place of a normalisation).
+
+
+def quat_mul_floats(a: tuple, b: tuple) -> tuple:
+    """`quat_mul` of two quaternions (x, y, z, w)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+
+
+def quat_apply_floats(q: tuple, v: tuple) -> tuple:
+    """`quat_apply` of one quaternion (4) to one vector (3)."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
+
+
+def matrix_from_quat_floats(q: tuple) -> tuple:
+    """`matrix_from_quat` of one quaternion -> 9-tuple, row-major."""
+    x, y, z, w = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    return (1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+            2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+            2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy))
+
+
+def quat_from_matrix_floats(m: tuple) -> tuple:
+    """`quat_from_matrix` of one 9-tuple (Shepperd's method, the same branch and formulas)."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    trace = m00 + m11 + m22
+    choice, best = 0, m00  # np.argmax: the first of equal maxima
+    if m11 > best:
+        choice, best = 1, m11
+    if m22 > best:
+        choice, best = 2, m22
+    if trace > best:
+        choice = 3
+    if choice == 3:
+        s = math.sqrt(max(1.0 + trace, 1e-12)) * 2
+        x, y, z, w = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s
+    elif choice == 0:
+        s = math.sqrt(max(1.0 + m00 - m11 - m22, 1e-12)) * 2
+        x, y, z, w = 0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s
+    elif choice == 1:
+        s = math.sqrt(max(1.0 + m11 - m00 - m22, 1e-12)) * 2
+        x, y, z, w = (m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s
+    else:
+        s = math.sqrt(max(1.0 + m22 - m00 - m11, 1e-12)) * 2
+        x, y, z, w = (m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return (-x, -y, -z, -w) if w < 0 else (x, y, z, w)
+
+
+def matrix_from_sixd_floats(d6: tuple) -> tuple:
+    """`matrix_from_sixd` of one 6D rotation (c0, c1) -> 9-tuple, row-major.
+
+    Raises ZeroDivisionError on a zero column, where the array version gives NaN."""
+    a0, a1, a2, b0, b1, b2 = d6
+    n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    x0, x1, x2 = a0 / n, a1 / n, a2 / n
+    dot = x0 * b0 + x1 * b1 + x2 * b2
+    b0, b1, b2 = b0 - dot * x0, b1 - dot * x1, b2 - dot * x2
+    n = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    y0, y1, y2 = b0 / n, b1 / n, b2 / n
+    return (x0, y0, x1 * y2 - x2 * y1,
+            x1, y1, x2 * y0 - x0 * y2,
+            x2, y2, x0 * y1 - x1 * y0)

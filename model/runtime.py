@@ -40,7 +40,7 @@ from torch import nn
 
 from model.config import MovinConfig
 from model.cvae import MovinCVAE
-from model.features import Normaliser, decode_pose, pose_features
+from model.features import Normaliser, PoseDecoder, pose_features
 from model.pointops import precompute_groups
 from model.pose import PoseFrame
 from model.skeleton import Skeleton, bandai_skeleton, bandai_tpose_rotations
@@ -223,6 +223,7 @@ class PoseEstimator:
         self.generator = torch.Generator().manual_seed(seed)
         self.skeleton: Skeleton = bandai_skeleton()
         self.tpose = bandai_tpose_rotations()
+        self._decode = PoseDecoder(self.skeleton)
         self._gm, self._gs = np.asarray(norm.g_mean), np.asarray(norm.g_std)
         self._xm, self._xs = np.asarray(norm.x_mean), np.asarray(norm.x_std)
         self.backend = _resolve_backend(backend)
@@ -311,7 +312,7 @@ class PoseEstimator:
         self._x_prev, self._g_prev = x_hat, g_hat
         g = g_hat[0] * self._gs + self._gm
         x = x_hat[0] * self._xs + self._xm
-        return PoseFrame(**decode_pose(self.skeleton, g, x, centroid))
+        return PoseFrame(**self._decode(g, x, centroid))
 
 
 __all__ = ["PoseEstimator", "PoseFrame", "load_checkpoint", "CheckpointError", "pose_features"]

@@ -273,3 +273,25 @@ def test_train_device_is_checked():
             resolve_device("cuda")
     with pytest.raises((SystemExit, RuntimeError), match="device"):
         resolve_device("tpu")
+
+
+def test_pose_decoder_agrees_with_the_numpy_reference():
+    from model.features import PoseDecoder, decode_pose_naive
+    from model.skeleton import bandai_skeleton
+
+    rng = np.random.default_rng(3)
+    m = read_bvh(CLIP, fps=20).slice(0, 5)
+    for sk in (bandai_skeleton(), m.skeleton.with_offsets(m.l_translations[0])):
+        decode = PoseDecoder(sk)
+        for _ in range(20):
+            g = rng.normal(size=G_DIM).astype(np.float32)
+            x = rng.normal(size=(J, X_DIM)).astype(np.float32)
+            centroid = np.array([rng.normal(), 0.0, rng.normal()])
+            got, want = decode(g, x, centroid), decode_pose_naive(sk, g, x, centroid)
+            assert got.keys() == want.keys()
+            for k in want:
+                assert got[k].shape == want[k].shape and got[k].dtype == want[k].dtype, k
+                np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-12, err_msg=k)
+    x[4, 3:6] = 0.0  # a zero 6D column: the reference's NaNs, not an exception
+    with np.errstate(invalid="ignore", divide="ignore"):
+        assert np.isnan(decode(g, x, centroid)["rotations"]).any()
