@@ -104,6 +104,28 @@ def fk_positions_floats(tree: tuple, l_translations: list, l_matrices: list) -> 
     return g_pos
 
 
+def fk_positions_quats_floats(tree: tuple, l_translations: list, l_rotations: list) -> list:
+    """`fk_positions_floats` from local quaternions: J (x, y, z, w) -> J (x, y, z) global positions."""
+    parents, has_children = tree
+    g_pos: list = [None] * len(parents)
+    g_rot: list = [None] * len(parents)
+    for j, p in enumerate(parents):
+        if p < 0:
+            g_pos[j], g_rot[j] = tuple(l_translations[j]), tuple(l_rotations[j])
+            continue
+        x, y, z, w = g_rot[p]
+        vx, vy, vz = l_translations[j]
+        tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+        px, py, pz = g_pos[p]
+        g_pos[j] = (px + (vx + w * tx + (y * tz - z * ty)), py + (vy + w * ty + (z * tx - x * tz)),
+                    pz + (vz + w * tz + (x * ty - y * tx)))
+        if has_children[j]:  # a leaf's global rotation is never used
+            bx, by, bz, bw = l_rotations[j]
+            g_rot[j] = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
+                        w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
+    return g_pos
+
+
 _TREES: dict[tuple[int, ...], tuple] = {}
 
 

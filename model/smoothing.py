@@ -9,7 +9,7 @@ is a slerp towards the new one by the filter's alpha. Bone offsets (the body's d
 do not change during a take) get a fixed slow low-pass; contacts pass through. Positions are
 recomputed by forward kinematics, so they stay consistent with the rotations.
 
-It runs between the model and the foot-contact IK (`tracker.LiveTracker`), in about 0.2 ms
+It runs between the model and the foot-contact IK (`tracker.LiveTracker`), in about 0.15 ms
 a frame (`movin bench`), and adds no frame of latency: it never waits for a future frame.
 """
 
@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.kinematics import fk_positions_from_matrices
-from model.pose import PoseFrame, local_translations
-from model.rotations import matrix_from_quat, quat_angle, quat_slerp
+from model.kinematics import fk_positions_quats_floats, fk_tree, forward_kinematics
+from model.pose import HIPS, PoseFrame, local_translations
+from model.rotations import quat_angle, quat_apply_floats, quat_slerp
 from model.skeleton import Skeleton
 
 
@@ -66,6 +66,7 @@ class PoseSmoother:
         self.config = config
         self.dt = 1.0 / config.rate_hz
         self._a_d = float(_alpha(config.d_cutoff, self.dt))  # the speed estimates' fixed weight
+        self._tree = fk_tree(skeleton.parents)
         self.reset()
 
     def reset(self) -> None:
@@ -74,6 +75,58 @@ class PoseSmoother:
         self._root: np.ndarray | None = None
         self._root_speed = 0.0
         self._offsets: np.ndarray | None = None
+
+    def apply(self, frame: PoseFrame) -> PoseFrame:
+        c, dt = self.config, self.dt
+        rot = np.asarray(frame.rotations, dtype=np.float64)
+        root = np.asarray(frame.root_position, dtype=np.float64)
+        offsets = np.asarray(frame.offsets, dtype=np.float64)
+        if not (np.isfinite(rot).all() and np.isfinite(root).all() and np.isfinite(offsets).all()):
+            raise ValueError("PoseSmoother: frame has non-finite rotations, root position or offsets")
+        if self._rot is None:
+            self._rot, self._root, self._offsets = rot.copy(), root.copy(), offsets.copy()
+            self._rot_speed = np.zeros(len(rot))
+            return frame
+        # quat_angle and quat_slerp of `PoseSmootherNaive`, sharing the angle between old and new: the
+        # same operations on the same values, (J,) where they had (J, 1).
+        prev = self._rot
+        dot = np.sum(prev * rot, axis=-1)  # (J,)
+        theta = np.arccos(np.clip(np.abs(dot), -1.0, 1.0))  # half the angle from the last output
+        speed = 2 * theta / dt
+        self._rot_speed = self._rot_speed + self._a_d * (speed - self._rot_speed)
+        t = _alpha(c.min_cutoff + c.beta * self._rot_speed, dt)  # (J,)
+        sin_theta = np.sin(theta)
+        near = sin_theta < 1e-6
+        safe = np.where(near, 1.0, sin_theta)
+        wa = np.where(near, 1 - t, np.sin((1 - t) * theta) / safe)
+        wb = np.where(near, t, np.sin(t * theta) / safe)
+        wb[dot < 0] *= -1.0  # the shorter arc: towards -rot
+        q = wa[:, None] * prev + wb[:, None] * rot
+        self._rot = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        r0, r1, r2 = root.tolist()
+        p0, p1, p2 = self._root.tolist()
+        d0, d1, d2 = r0 - p0, r1 - p1, r2 - p2
+        root_speed = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / dt
+        self._root_speed += self._a_d * (root_speed - self._root_speed)
+        self._root = self._root + float(_alpha(c.root_min_cutoff + c.root_beta * self._root_speed, dt)) * (root - self._root)
+        self._offsets = self._offsets + c.offsets_alpha * (offsets - self._offsets)
+        return dataclasses.replace(
+            frame, rotations=self._rot.copy(), root_position=self._root.copy(), offsets=self._offsets.copy(),
+            positions=self._positions(),
+        )
+
+    def _positions(self) -> np.ndarray:
+        """FK (J, 3) of the filtered pose, joint_Root on the floor (`local_translations`, floats)."""
+        rotations = self._rot.tolist()
+        l_trans = self._offsets.tolist()
+        hx, hy, hz = quat_apply_floats(rotations[0], l_trans[HIPS])
+        r0, r1, r2 = self._root.tolist()
+        l_trans[0] = (r0 - hx, r1 - hy, r2 - hz)
+        return np.array(fk_positions_quats_floats(self._tree, l_trans, rotations))
+
+
+class PoseSmootherNaive(PoseSmoother):
+    """`PoseSmoother` with whole-array numpy steps: the reference the fast `apply` is tested against."""
 
     def apply(self, frame: PoseFrame) -> PoseFrame:
         c, dt = self.config, self.dt
@@ -96,7 +149,7 @@ class PoseSmoother:
         self._root = self._root + _alpha(c.root_min_cutoff + c.root_beta * self._root_speed, dt) * (root - self._root)
         self._offsets = self._offsets + c.offsets_alpha * (offsets - self._offsets)
         l_trans = local_translations(self._root, self._rot, self._offsets, root="floor")
-        positions = fk_positions_from_matrices(self.skeleton.parents, l_trans, matrix_from_quat(self._rot))
+        positions, _ = forward_kinematics(self.skeleton.parents, l_trans, self._rot)
         return dataclasses.replace(
             frame, rotations=self._rot.copy(), root_position=self._root.copy(), offsets=self._offsets.copy(),
             positions=positions,

@@ -75,8 +75,8 @@ def test_tpose_keeps_the_standing_twist():
         assert np.degrees(R.quat_angle(delta, swing)) < 1e-3, name
 
 
-def test_level_by_level_positions_agree_with_forward_kinematics():
-    from model.kinematics import fk_positions_from_matrices
+def test_float_positions_agree_with_forward_kinematics():
+    from model.kinematics import fk_positions_from_matrices, fk_positions_quats_floats, fk_tree
     from model.rotations import matrix_from_quat, quat_from_axis_angle
     from model.skeleton import bandai_skeleton
 
@@ -87,4 +87,6 @@ def test_level_by_level_positions_agree_with_forward_kinematics():
         l_trans = sk.offsets + rng.normal(size=sk.offsets.shape) * 0.05
         expected, _ = forward_kinematics(sk.parents, l_trans, q)
         got = fk_positions_from_matrices(sk.parents, l_trans, matrix_from_quat(q))
+        np.testing.assert_allclose(got, expected, atol=1e-12)
+        got = fk_positions_quats_floats(fk_tree(sk.parents), l_trans.tolist(), q.tolist())
         np.testing.assert_allclose(got, expected, atol=1e-12)

@@ -77,3 +77,21 @@ def test_bad_settings_and_frames_are_named():
     bad.root_position = np.array([np.nan, 0, 0])
     with pytest.raises(ValueError, match="non-finite"):
         sm.apply(bad)
+
+
+def test_fast_filter_agrees_with_the_naive_one():
+    from model.smoothing import PoseSmootherNaive
+
+    rng = np.random.default_rng(5)
+    base = quat_from_axis_angle(rng.normal(size=(J, 3)))
+    base[0] = [0, 0, 0, 1]
+    fast, naive = PoseSmoother(SK), PoseSmootherNaive(SK)
+    root = np.array([0.0, 0.9, 2.0])
+    for k in range(40):
+        frame = _noisy(rng, base, root + [0.03 * k, 0, 0], deg=20.0 if k % 7 else 0.0, cm=2.0)
+        if k == 20:
+            frame.rotations[3] *= -1  # the same rotation from the other hemisphere: the shorter arc
+            frame.offsets = frame.offsets * 1.1
+        got, want = fast.apply(frame), naive.apply(frame)
+        for name in ("rotations", "root_position", "offsets", "positions", "contacts"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-12, err_msg=name)
