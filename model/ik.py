@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from model.rotations import quat_apply_one
+from model.rotations import quat_apply_floats, quat_apply_one, quat_mul_floats
 from model.skeleton import Skeleton
 
 _EPS = 1e-9
@@ -101,7 +101,7 @@ def _any_perpendicular(v: np.ndarray) -> np.ndarray:
     return _unit(_cross(v, trial))[0]
 
 
-def two_bone_ik(
+def two_bone_ik_naive(
     g_hip: np.ndarray,
     g_knee: np.ndarray,
     g_foot: np.ndarray,
@@ -183,6 +183,139 @@ def two_bone_ik(
     return hip_rot / np.sqrt(np.dot(hip_rot, hip_rot)), knee_rot / np.sqrt(np.dot(knee_rot, knee_rot))
 
 
+def two_bone_ik(
+    g_hip: np.ndarray,
+    g_knee: np.ndarray,
+    g_foot: np.ndarray,
+    g_hip_rot: np.ndarray,
+    g_knee_rot: np.ndarray,
+    target: np.ndarray,
+    pole: np.ndarray | None = None,
+    *,
+    eps: float = 1e-6,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`two_bone_ik_naive` (see it for the method and the arguments) on Python floats: the same
+    steps in the same order, without numpy's per-call cost on (3,) arrays."""
+    a, b, c, t, hr, kr = (tuple(np.asarray(x, dtype=np.float64).tolist())
+                          for x in (g_hip, g_knee, g_foot, target, g_hip_rot, g_knee_rot))
+    p = None if pole is None else tuple(np.asarray(pole, dtype=np.float64).tolist())
+    hip_rot, knee_rot = _two_bone_ik_floats(a, b, c, hr, kr, t, p, eps)
+    return np.array(hip_rot), np.array(knee_rot)
+
+
+def _two_bone_ik_floats(a: tuple, b: tuple, c: tuple, g_hip_rot: tuple, g_knee_rot: tuple, t: tuple,
+                        pole: tuple | None, eps: float = 1e-6) -> tuple[tuple, tuple]:
+    if not all(map(math.isfinite, a + b + c + t)):
+        raise ValueError(f"two_bone_ik: non-finite input, hip {a}, knee {b}, foot {c}, target {t}")
+    ab_v, bc_v, ac_v = _f_sub(b, a), _f_sub(c, b), _f_sub(c, a)
+    ab, l_ab = _f_unit(ab_v)
+    bc, l_bc = _f_unit(bc_v)
+    if l_ab < eps or l_bc < eps:
+        raise ValueError(f"two_bone_ik: bone lengths {l_ab:.3g}, {l_bc:.3g} m; both must be > {eps}")
+    ac, l_ac = _f_unit(ac_v)
+    at, l_at = _f_unit(_f_sub(t, a))
+    if l_at < _EPS:
+        at = ac if l_ac > _EPS else ab
+    l_at = min(max(l_at, abs(l_ab - l_bc) + eps), l_ab + l_bc - eps)
+
+    axis, n = _f_unit(_f_cross(ac_v, ab_v))
+    if n < 1e-6 * l_ab * l_bc:
+        if pole is not None:
+            axis, n = _f_unit(_f_cross(ac_v, _f_sub(pole, a)))
+        if n < _EPS:
+            axis = _f_any_perpendicular(ac if l_ac > _EPS else ab)
+
+    # 1. Bend
+    hip_now = _f_angle(ac, ab) if l_ac > _EPS else 0.0
+    knee_now = _f_angle((-ab[0], -ab[1], -ab[2]), bc)
+    hip_new = math.acos(min(max((l_ab**2 + l_at**2 - l_bc**2) / (2 * l_ab * l_at), -1.0), 1.0))
+    knee_new = math.acos(min(max((l_ab**2 + l_bc**2 - l_at**2) / (2 * l_ab * l_bc), -1.0), 1.0))
+    r_hip = _f_rot(axis, hip_new - hip_now)
+    r_knee = _f_rot(axis, knee_new - knee_now)
+    hip_rot = _qmul_f(r_hip, g_hip_rot)
+    knee_rot = _qmul_f(r_knee, _qmul_f(r_hip, g_knee_rot))
+    knee = _f_add(a, _qapply_f(r_hip, ab_v))
+    foot = _f_add(knee, _qapply_f(_qmul_f(r_knee, r_hip), bc_v))
+
+    # 2. Swing
+    r_swing = _f_qbetween(_f_sub(foot, a), at)
+    hip_rot = _qmul_f(r_swing, hip_rot)
+    knee_rot = _qmul_f(r_swing, knee_rot)
+    knee = _f_add(a, _qapply_f(r_swing, _f_sub(knee, a)))
+
+    # 3. Twist
+    if pole is not None:
+        ka, pa = _f_sub(knee, a), _f_sub(pole, a)
+        k, p = _f_dot(ka, at), _f_dot(pa, at)
+        k_dir, k_n = _f_unit((ka[0] - k * at[0], ka[1] - k * at[1], ka[2] - k * at[2]))
+        p_dir, p_n = _f_unit((pa[0] - p * at[0], pa[1] - p * at[1], pa[2] - p * at[2]))
+        if k_n > 1e-6 and p_n > 1e-6:
+            r_twist = _f_rot(at, math.atan2(_f_dot(_f_cross(k_dir, p_dir), at), _f_dot(k_dir, p_dir)))
+            hip_rot = _qmul_f(r_twist, hip_rot)
+            knee_rot = _qmul_f(r_twist, knee_rot)
+    return _f_qnormalize(hip_rot), _f_qnormalize(knee_rot)
+
+
+# Tuple twins of the helpers above, for `two_bone_ik` and `FootContactIK`.
+_qmul_f, _qapply_f = quat_mul_floats, quat_apply_floats
+
+
+def _qinv_f(q: tuple) -> tuple:
+    return (-q[0], -q[1], -q[2], q[3])
+
+
+def _f_add(u: tuple, v: tuple) -> tuple:
+    return (u[0] + v[0], u[1] + v[1], u[2] + v[2])
+
+
+def _f_sub(u: tuple, v: tuple) -> tuple:
+    return (u[0] - v[0], u[1] - v[1], u[2] - v[2])
+
+
+def _f_dot(u: tuple, v: tuple) -> float:
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _f_cross(u: tuple, v: tuple) -> tuple:
+    ux, uy, uz = u
+    vx, vy, vz = v
+    return (uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx)
+
+
+def _f_unit(v: tuple) -> tuple[tuple, float]:
+    x, y, z = v
+    n = math.sqrt(x * x + y * y + z * z)
+    return ((x / n, y / n, z / n) if n > _EPS else (0.0, 0.0, 0.0)), n
+
+
+def _f_angle(u: tuple, v: tuple) -> float:
+    return math.acos(min(max(_f_dot(u, v), -1.0), 1.0))
+
+
+def _f_rot(axis: tuple, angle: float) -> tuple:
+    s = math.sin(0.5 * angle)
+    return (axis[0] * s, axis[1] * s, axis[2] * s, math.cos(0.5 * angle))
+
+
+def _f_qbetween(u: tuple, v: tuple) -> tuple:
+    u, v = _f_unit(u)[0], _f_unit(v)[0]
+    w = 1.0 + _f_dot(u, v)
+    if w < 1e-9:
+        return (*_f_any_perpendicular(u), 0.0)
+    return _f_qnormalize((*_f_cross(u, v), w))
+
+
+def _f_qnormalize(q: tuple) -> tuple:
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
+
+
+def _f_any_perpendicular(v: tuple) -> tuple:
+    trial = (1.0, 0.0, 0.0) if abs(v[0]) < 0.9 else (0.0, 1.0, 0.0)
+    return _f_unit(_f_cross(v, trial))[0]
+
+
 @dataclasses.dataclass(frozen=True)
 class LegChain:
     """Joint indices of one leg: upper leg (hip joint), lower leg (knee), foot (ankle), toes."""
@@ -239,7 +372,132 @@ class FootContactIK:
                     needed.add(j)
                     j = int(skeleton.parents[j])
         self._chain = sorted(needed)  # parents come before children
+        self._parents = skeleton.parents.tolist()
+        self._hips = skeleton.index("Hips")
         self.reset()
+
+    def reset(self) -> None:
+        self._prev_foot: list[tuple | None] = [None, None]  # last output foot position (x, y, z)
+        self._in_contact = [False, False]
+        self._gap = [(0.0, 0.0, 0.0), (0.0, 0.0, 0.0)]  # output - predicted foot, while releasing
+
+    def targets(self, predicted_feet: np.ndarray, contacts: np.ndarray) -> tuple[list[np.ndarray], list[bool]]:
+        """Foot targets (2 x (3,)) from the predicted feet (2, 3) and the contacts (2,); advances
+        nothing (apply() records the state)."""
+        feet = [tuple(p) for p in np.asarray(predicted_feet, dtype=np.float64).tolist()]
+        out, active = self._targets(feet, np.asarray(contacts, dtype=np.float64).tolist())
+        return [np.array(t) for t in out], active
+
+    def _targets(self, feet: list[tuple], contacts: list[float]) -> tuple[list[tuple], list[bool]]:
+        out, active = [], []
+        blend, keep, reach = self.blend, 1.0 - self.blend, self.max_correction
+        for i in range(2):
+            px, py, pz = feet[i]
+            planted = contacts[i] > self.confidence
+            prev = self._prev_foot[i]
+            if planted and self._in_contact[i] and prev is not None:
+                target = (keep * prev[0] + blend * px, keep * prev[1] + blend * py, keep * prev[2] + blend * pz)
+                (dx, dy, dz), n = _f_unit((target[0] - px, target[1] - py, target[2] - pz))
+                if n > reach:  # bounded: the lock slides with the network's foot
+                    target = (px + dx * reach, py + dy * reach, pz + dz * reach)
+                out.append(target)
+                active.append(True)
+            elif planted:
+                out.append(feet[i])  # onset: lock where the network put it
+                active.append(False)
+            else:
+                r = 1.0 - self.release
+                gx, gy, gz = self._gap[i]
+                gx, gy, gz = gx * r, gy * r, gz * r  # at most max_correction: it was a held gap
+                if math.sqrt(gx * gx + gy * gy + gz * gz) < 1e-5:
+                    gx, gy, gz = 0.0, 0.0, 0.0
+                out.append((px + gx, py + gy, pz + gz))
+                active.append(gx != 0.0 or gy != 0.0 or gz != 0.0)
+        return out, active
+
+    def apply(self, frame: Any) -> Any:
+        """A new PoseFrame with the legs solved; `frame` is left untouched.
+
+        Only the leg joints' rotations and positions change; the other positions are the frame's.
+        """
+        rotations = np.asarray(frame.rotations, dtype=np.float64)
+        offsets = np.asarray(frame.offsets, dtype=np.float64)
+        J = self.skeleton.n_joints
+        if rotations.shape != (J, 4) or offsets.shape != (J, 3):
+            raise ValueError(
+                f"FootContactIK: rotations {rotations.shape}, offsets {offsets.shape}; need ({J}, 4), ({J}, 3)"
+            )
+        contacts = np.asarray(frame.contacts, dtype=np.float64).reshape(-1)
+        if contacts.shape != (2,):
+            raise ValueError(f"FootContactIK: contacts shape {contacts.shape}, need (2,)")
+        root = np.asarray(frame.root_position, dtype=np.float64)
+        if not (np.all(np.isfinite(rotations)) and np.all(np.isfinite(offsets)) and np.all(np.isfinite(root))):
+            raise ValueError("FootContactIK: frame has non-finite rotations, offsets or root position")
+        l_rot, l_off, contacts = rotations.tolist(), offsets.tolist(), contacts.tolist()
+        g_pos, g_rot = self._leg_fk(tuple(root.tolist()), l_off, l_rot)
+        predicted = [g_pos[leg.foot] for leg in self.legs]
+        targets, active = self._targets(predicted, contacts)
+
+        rows, rots, joints, places = [], [], [], []  # what changes, set into copies at the end
+        for i, leg in enumerate(self.legs):
+            foot_out = predicted[i]
+            if active[i]:
+                a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
+                hip_rot, knee_rot = _two_bone_ik_floats(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
+                                                        self._pole(g_pos, g_rot, leg, l_off))
+                rows += [leg.upper, leg.lower, leg.foot]
+                rots += [_qmul_f(_qinv_f(g_rot[self._parents[leg.upper]]), hip_rot),
+                         _qmul_f(_qinv_f(hip_rot), knee_rot),
+                         _qmul_f(_qinv_f(knee_rot), g_rot[leg.foot])]  # the foot keeps its global rotation
+                knee = _f_add(a, _qapply_f(hip_rot, l_off[leg.lower]))
+                foot_out = _f_add(knee, _qapply_f(knee_rot, l_off[leg.foot]))
+                joints += [leg.upper, leg.lower, leg.foot]
+                places += [a, knee, foot_out]
+                if leg.toes is not None:
+                    joints.append(leg.toes)
+                    places.append(_f_add(foot_out, _qapply_f(g_rot[leg.foot], l_off[leg.toes])))
+            self._gap[i] = _f_sub(foot_out, predicted[i])
+            self._prev_foot[i] = foot_out
+            self._in_contact[i] = contacts[i] > self.confidence
+        new_rot = rotations.copy()
+        new_pos = np.array(frame.positions, dtype=np.float64)
+        if rows:
+            new_rot[rows] = rots
+            new_pos[joints] = places
+        return dataclasses.replace(frame, rotations=new_rot, positions=new_pos)
+
+    def _leg_fk(self, root: tuple, offsets: list, rotations: list) -> tuple[dict, dict]:
+        """Global positions and rotations (tuples) of the legs and their ancestors only (a dict per joint)."""
+        g_pos: dict[int, tuple] = {}
+        g_rot: dict[int, tuple] = {}
+        for j in self._chain:
+            p = self._parents[j]
+            local = root if j == self._hips else offsets[j]
+            if p < 0:
+                g_pos[j], g_rot[j] = tuple(local), tuple(rotations[j])
+            else:
+                g_pos[j] = _f_add(g_pos[p], _qapply_f(g_rot[p], local))
+                g_rot[j] = _qmul_f(g_rot[p], rotations[j])
+        return g_pos, g_rot
+
+    def _pole(self, g_pos: dict, g_rot: dict, leg: LegChain, offsets: list) -> tuple:
+        """Where the knee points now; for a straight leg, the way the toes point."""
+        a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
+        foot_line = _f_unit(_f_sub(c, a))[0]
+        ba = _f_sub(b, a)
+        k = _f_dot(ba, foot_line)
+        bend = (ba[0] - k * foot_line[0], ba[1] - k * foot_line[1], ba[2] - k * foot_line[2])
+        thigh = _f_unit(ba)[1]
+        if _f_unit(bend)[1] > 0.01 * thigh:
+            return b
+        forward = _qapply_f(g_rot[leg.foot], offsets[leg.toes]) if leg.toes is not None else (0.0, 0.0, 1.0)
+        u = _f_unit(forward)[0]
+        return (b[0] + u[0] * thigh, b[1] + u[1] * thigh, b[2] + u[2] * thigh)
+
+
+class FootContactIKNaive(FootContactIK):
+    """`FootContactIK` on (3,) and (4,) arrays with `two_bone_ik_naive`: the reference the fast
+    class is tested against."""
 
     def reset(self) -> None:
         self._prev_foot: list[np.ndarray | None] = [None, None]  # last output foot position (3,)
@@ -300,7 +558,7 @@ class FootContactIK:
             foot_out = predicted[i]
             if active[i]:
                 a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
-                hip_rot, knee_rot = two_bone_ik(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
+                hip_rot, knee_rot = two_bone_ik_naive(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
                                                 self._pole(g_pos, g_rot, leg, offsets))
                 new_rot[leg.upper] = _qmul(_qinv(g_rot[self.skeleton.parents[leg.upper]]), hip_rot)
                 new_rot[leg.lower] = _qmul(_qinv(hip_rot), knee_rot)
@@ -320,7 +578,7 @@ class FootContactIK:
         """Global positions and rotations of the legs and their ancestors only (a dict per joint)."""
         g_pos: dict[int, np.ndarray] = {}
         g_rot: dict[int, np.ndarray] = {}
-        hips = self.skeleton.index("Hips")
+        hips = self._hips
         for j in self._chain:
             p = self.skeleton.parents[j]
             local = root if j == hips else offsets[j]

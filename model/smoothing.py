@@ -108,7 +108,8 @@ class PoseSmoother:
         d0, d1, d2 = r0 - p0, r1 - p1, r2 - p2
         root_speed = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / dt
         self._root_speed += self._a_d * (root_speed - self._root_speed)
-        self._root = self._root + float(_alpha(c.root_min_cutoff + c.root_beta * self._root_speed, dt)) * (root - self._root)
+        a_root = float(_alpha(c.root_min_cutoff + c.root_beta * self._root_speed, dt))
+        self._root = self._root + a_root * (root - self._root)
         self._offsets = self._offsets + c.offsets_alpha * (offsets - self._offsets)
         return dataclasses.replace(
             frame, rotations=self._rot.copy(), root_position=self._root.copy(), offsets=self._offsets.copy(),

@@ -277,3 +277,44 @@ def test_ik_reduces_sliding_on_a_noisy_mocap_walk(shared_clips):
     m_raw, m_ik = compute_metrics(as_dict(raw), gt), compute_metrics(as_dict(fixed), gt)
     assert m_ik["foot_slide_cm"] < 0.6 * m_raw["foot_slide_cm"], (m_raw["foot_slide_cm"], m_ik["foot_slide_cm"])
     assert m_ik["joint_pos_cm"] < m_raw["joint_pos_cm"] + 1.0
+
+
+def test_two_bone_ik_agrees_with_the_naive_one():
+    from model.ik import two_bone_ik_naive
+
+    rng = np.random.default_rng(7)
+    straight = bandai_tpose_rotations().copy()
+    for k in range(60):
+        rot = straight if k % 10 == 0 else _standing(rng.uniform(0.0, 0.8))
+        g_pos, g_rot = _leg(rot)
+        a, b, c = g_pos[LEG_L.upper], g_pos[LEG_L.lower], g_pos[LEG_L.foot]
+        target = c + rng.normal(size=3) * (0.05 if k % 3 else 1.0)  # near, and often out of reach
+        if k % 15 == 7:
+            target = a.copy()  # on the hip
+        pole = None if k % 4 == 0 else b + rng.normal(size=3) * 0.3
+        args = (a, b, c, g_rot[LEG_L.upper], g_rot[LEG_L.lower], target, pole)
+        for got, want in zip(two_bone_ik(*args), two_bone_ik_naive(*args), strict=True):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("settings", [{}, {"blend": 0.1, "max_correction": 0.05}, {"blend": 0.0, "release": 1.0},
+                                      {"confidence": 0.8, "max_correction": 0.2}])
+def test_fast_ik_agrees_with_the_naive_one(settings):
+    from model.ik import FootContactIKNaive
+
+    rng = np.random.default_rng(2)
+    fast, naive = FootContactIK(SK, **settings), FootContactIKNaive(SK, **settings)
+    rot = _standing(0.35)
+    for t in range(40):
+        if t == 25:
+            fast.reset()
+            naive.reset()
+        root = np.array([0.01 * t, 0.87, 0.004 * t]) + rng.normal(scale=0.01, size=3)
+        contacts = rng.choice([0.0, 0.6, 0.9, 1.0], size=2) if t % 9 else np.zeros(2)
+        f = _frame(root, rot if t % 13 else bandai_tpose_rotations().copy(), contacts)
+        got, want = fast.apply(f), naive.apply(f)
+        np.testing.assert_allclose(got.rotations, want.rotations, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got.positions, want.positions, rtol=0, atol=1e-12)
+        feet = f.positions[[LEG_L.foot, LEG_R.foot]]
+        for a, b in zip(fast.targets(feet, contacts)[0], naive.targets(feet, contacts)[0], strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)

@@ -86,11 +86,12 @@ def test_float_twins_agree_with_the_array_functions():
     v = rng.normal(size=(200, 3))
     d6 = rng.normal(size=(200, 6))
     m = R.matrix_from_sixd(d6)
+    rows = lambda a: [tuple(r) for r in a.tolist()]
     # the same operations in the same order: the same bits
-    np.testing.assert_array_equal([R.quat_mul_floats(*p) for p in zip(map(tuple, q), map(tuple, b))], R.quat_mul(q, b))
-    np.testing.assert_array_equal([R.quat_apply_floats(*p) for p in zip(map(tuple, q), map(tuple, v))], R.quat_apply(q, v))
-    np.testing.assert_array_equal([R.matrix_from_quat_floats(tuple(x)) for x in q], R.matrix_from_quat(q).reshape(-1, 9))
-    np.testing.assert_array_equal([R.matrix_from_sixd_floats(tuple(x)) for x in d6], m.reshape(-1, 9))
+    np.testing.assert_array_equal([R.quat_mul_floats(*p) for p in zip(rows(q), rows(b))], R.quat_mul(q, b))
+    np.testing.assert_array_equal([R.quat_apply_floats(*p) for p in zip(rows(q), rows(v))], R.quat_apply(q, v))
+    np.testing.assert_array_equal([R.matrix_from_quat_floats(x) for x in rows(q)], R.matrix_from_quat(q).reshape(-1, 9))
+    np.testing.assert_array_equal([R.matrix_from_sixd_floats(x) for x in rows(d6)], m.reshape(-1, 9))
     np.testing.assert_allclose([R.quat_from_matrix_floats(tuple(x)) for x in m.reshape(-1, 9)], R.quat_from_matrix(m),
                                rtol=0, atol=1e-15)
     # Shepperd's four branches, and the half turns where w = 0 decides the sign
