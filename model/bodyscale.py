@@ -23,7 +23,9 @@ See `model.kinematics` for frames and units (world y up, floor at y = 0).
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
+import math
 from collections import deque
 
 import numpy as np
@@ -50,7 +52,7 @@ class BodyScale:
         self.min_points = int(min_points)
         self.top_ratio = float(top_ratio)
         self.limits = (float(limits[0]), float(limits[1]))
-        self._ratios: deque[float] = deque(maxlen=int(window))
+        self._ratios = RunningMedian(int(window))
         self.scale = 1.0
 
     def reset(self) -> None:
@@ -61,15 +63,16 @@ class BodyScale:
     def observe(self, pose: PoseFrame, sampled: np.ndarray, valid: np.ndarray) -> float:
         """Update the running scale with one frame's cloud (sampled (N, 3) world, valid (N,)); the scale."""
         valid = np.asarray(valid, dtype=bool)
-        if int(valid.sum()) >= self.min_points:
-            top = float(np.percentile(np.asarray(sampled)[valid, 1], 98))
+        heights = np.asarray(sampled)[valid, 1]
+        if len(heights) >= self.min_points:
+            top = float(percentile_98(heights))
             pos = pose.positions
-            pred_top = max(pos[self.head, 1] + HEAD_TOP, pos[self.hands[0], 1] + HAND_TOP,
-                           pos[self.hands[1], 1] + HAND_TOP)
-            if pred_top > 0.3 and np.isfinite(top):
+            pred_top = max(float(pos[self.head, 1]) + HEAD_TOP, float(pos[self.hands[0], 1]) + HAND_TOP,
+                           float(pos[self.hands[1], 1]) + HAND_TOP)
+            if pred_top > 0.3 and math.isfinite(top):
                 self._ratios.append(top / pred_top / self.top_ratio)
         if self._ratios:
-            self.scale = float(np.clip(np.median(self._ratios), *self.limits))
+            self.scale = min(max(self._ratios.median(), self.limits[0]), self.limits[1])
         return self.scale
 
     def apply(self, pose: PoseFrame, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
@@ -78,6 +81,52 @@ class BodyScale:
         if s == 1.0:
             return pose
         return scale_pose(pose, s)
+
+
+def percentile_98(a: np.ndarray) -> np.floating:
+    """``np.percentile(a, 98)`` of a 1-D float array, the same bits: one partition, numpy's own
+    linear interpolation in the array's dtype, without its general-purpose set-up (most of the
+    time on a few hundred heights). NaN if `a` has one, as numpy gives."""
+    if a.dtype.kind != "f" or a.ndim != 1 or len(a) == 0:
+        return np.percentile(a, 98)
+    n = len(a)
+    virtual = (n - 1) * 0.98
+    lo = math.floor(virtual)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(a, (lo, hi, n - 1))  # the last: where a NaN sorts
+    if np.isnan(part[-1]):
+        return part[-1]
+    below, above = part[lo], part[hi]
+    t = virtual - lo
+    diff = above - below
+    return above - diff * (1 - t) if t >= 0.5 else below + diff * t
+
+
+class RunningMedian:
+    """The median of the last `window` values: a deque for their order, a sorted list for the
+    median (one bisection in, one out), the value ``np.median`` gives over the same values."""
+
+    def __init__(self, window: int) -> None:
+        self._order: deque[float] = deque(maxlen=window)
+        self._sorted: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def clear(self) -> None:
+        self._order.clear()
+        self._sorted.clear()
+
+    def append(self, value: float) -> None:
+        value = float(value)
+        if len(self._order) == self._order.maxlen:
+            del self._sorted[bisect.bisect_left(self._sorted, self._order[0])]
+        self._order.append(value)
+        bisect.insort(self._sorted, value)
+
+    def median(self) -> float:
+        s, n = self._sorted, len(self._sorted)
+        return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2
 
 
 def scale_pose(pose: PoseFrame, s: float) -> PoseFrame:

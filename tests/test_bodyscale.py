@@ -78,3 +78,32 @@ def test_too_few_points_or_a_reset_keep_the_network_size():
     assert bs.scale == 1.0
     with pytest.raises(ValueError, match="limits"):
         BodyScale(SK, limits=(1.1, 1.3))
+
+
+def test_percentile_98_is_numpys_bit_for_bit():
+    from model.bodyscale import percentile_98
+
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 50, 51, 137, 256, 1000):
+        for dtype in (np.float32, np.float64):
+            a = (rng.random(n) * 2.0 - 0.3).astype(dtype)
+            got, want = percentile_98(a), np.percentile(a, 98)
+            assert got == want and got.dtype == want.dtype, (n, dtype)
+    a[5] = np.nan
+    assert np.isnan(percentile_98(a)) and np.isnan(np.percentile(a, 98))
+
+
+def test_running_median_is_numpys_over_the_window():
+    from collections import deque
+
+    from model.bodyscale import RunningMedian
+
+    rng = np.random.default_rng(2)
+    fast, window = RunningMedian(40), deque(maxlen=40)
+    for _ in range(300):
+        v = float(np.round(rng.normal(), 1))  # repeats: removal must take one equal value
+        fast.append(v)
+        window.append(v)
+        assert fast.median() == float(np.median(window)) and len(fast) == len(window)
+    fast.clear()
+    assert len(fast) == 0
