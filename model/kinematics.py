@@ -133,7 +133,8 @@ def fk_tree(parents) -> tuple:
     """(parents as ints, whether each joint has a child), cached per parents tuple."""
     key = tuple(int(p) for p in parents)
     if key not in _TREES:
-        _TREES[key] = (key, tuple(j in set(key) for j in range(len(key))))
+        with_children = set(key)
+        _TREES[key] = (key, tuple(j in with_children for j in range(len(key))))
     return _TREES[key]
 
 

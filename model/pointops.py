@@ -81,12 +81,12 @@ def ball_query_naive(
 def _pairwise_d2(points: np.ndarray) -> np.ndarray:
     """(V, V) squared distances, |p|^2 + |q|^2 - 2 p.q clamped at 0, zero diagonal.
 
-    In place where the old three temporaries were: the same operations in the same order, so the
-    same bits (the samplings downstream compare distances exactly).
+    In place where there were three temporaries: the same operations in the same order, so the
+    same bits (the samplings downstream compare distances exactly). Doubling a factor instead of
+    the product is exact too, and touches V x 3 numbers, not V x V.
     """
     sq = np.sum(points * points, axis=1)
-    gram = points @ points.T
-    gram *= 2.0
+    gram = (2.0 * points) @ points.T
     d2 = sq[:, None] + sq[None, :]
     d2 -= gram
     np.maximum(d2, 0.0, out=d2)

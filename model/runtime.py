@@ -30,6 +30,7 @@ interchangeable: the tests hold all three to the eager model's poses.
 from __future__ import annotations
 
 import io
+import math
 import warnings
 from collections import deque
 from pathlib import Path
@@ -224,6 +225,8 @@ class PoseEstimator:
         self.skeleton: Skeleton = bandai_skeleton()
         self.tpose = bandai_tpose_rotations()
         self._decode = PoseDecoder(self.skeleton)
+        self._history_seconds = tuple(k / HISTORY_RATE_HZ for k in self.cfg.history)
+        self._z_mean = np.zeros((1, self.cfg.latent), np.float32)  # the prior's mean; read only by the graphs
         self._gm, self._gs = np.asarray(norm.g_mean), np.asarray(norm.g_std)
         self._xm, self._xs = np.asarray(norm.x_mean), np.asarray(norm.x_std)
         self.backend = _resolve_backend(backend)
@@ -243,11 +246,11 @@ class PoseEstimator:
     @property
     def history_seconds(self) -> tuple[float, ...]:
         """How far back each history frame is taken, seconds (0, 0.25, ..., 1.0 for the paper's)."""
-        return tuple(k / HISTORY_RATE_HZ for k in self.cfg.history)
+        return self._history_seconds
 
     def reset(self) -> None:
-        # (timestamp, feature, centroid, present) of the frames the history may still need
-        self._feats: deque[tuple[float, np.ndarray, np.ndarray, bool]] = deque()
+        # (timestamp, feature, centroid (x, y, z), present) of the frames the history may still need
+        self._feats: deque[tuple[float, np.ndarray, tuple, bool]] = deque()
         self._steps = 0
         self.history_times: tuple[float, ...] = ()
         self._g_prev = np.zeros((1, len(self.norm.g_mean)), np.float32)  # normalised: zeros are the mean pose
@@ -259,7 +262,7 @@ class PoseEstimator:
         docstring); the buffer's newest entry is the frame at t."""
         times = [f[0] for f in self._feats]
         out = []
-        for back in self.history_seconds:
+        for back in self._history_seconds:
             target = t - back + TIME_TOLERANCE
             i = len(times) - 1
             while i > 0 and times[i] > target:
@@ -272,7 +275,7 @@ class PoseEstimator:
         if self._feats and t <= self._feats[-1][0]:
             self._feats.clear()  # time went back (a replay that loops): the history starts over
         self._feats.append((t, *entry))
-        oldest = t - max(self.history_seconds) + TIME_TOLERANCE
+        oldest = t - max(self._history_seconds) + TIME_TOLERANCE
         while len(self._feats) > 1 and self._feats[1][0] <= oldest:
             self._feats.popleft()
 
@@ -291,23 +294,25 @@ class PoseEstimator:
         elif self._centroid is None:
             self._centroid = np.zeros(3)
         centroid = self._centroid
-        centred = np.where(valid[:, None], sampled - centroid.astype(np.float32), 0.0).astype(np.float32)
+        centred = np.where(valid[:, None], sampled - centroid.astype(np.float32), 0.0).astype(np.float32, copy=False)
         groups = precompute_groups(centred, valid, sa1=self.cfg.sa1, sa2=self.cfg.sa2)
         feat = self._graphs.encode(centred[None], *(groups[k][None] for k in ("c1", "g1", "c2", "g2")))
         t = self._steps / HISTORY_RATE_HZ if timestamp is None else float(timestamp)
-        if not np.isfinite(t):
+        if not math.isfinite(t):
             raise ValueError(f"step: timestamp must be a finite number of seconds, got {timestamp!r}")
         self._steps += 1
-        self._push(t, (feat, centroid.copy(), present))
+        cx, cy, cz = centroid.tolist()
+        self._push(t, (feat, (cx, cy, cz), present))
         hist = [self._feats[i] for i in self.history_frames(t)]
         self.history_times = tuple(h[0] for h in hist)  # when each history frame was (s), for checks
         feats = np.stack([h[1] for h in hist])[None]  # (1, H, P)
-        offsets = np.stack([h[2] - centroid for h in hist]).astype(np.float32)[None]  # (1, H, 3)
+        # (1, H, 3): each history frame's centroid from this one's, in float64 and then rounded
+        offsets = np.array([[(hx - cx, hy - cy, hz - cz) for _, _, (hx, hy, hz), _ in hist]], np.float32)
         pres = np.array([[float(h[3]) for h in hist]], np.float32)  # (1, H)
         if self.z_mode == "sample":
             z = torch.randn(1, self.cfg.latent, generator=self.generator).numpy()
         else:
-            z = np.zeros((1, self.cfg.latent), np.float32)
+            z = self._z_mean
         x_hat, g_hat = self._graphs.generate(feats, offsets, pres, self._x_prev, self._g_prev, z)
         self._x_prev, self._g_prev = x_hat, g_hat
         g = g_hat[0] * self._gs + self._gm
