@@ -50,9 +50,9 @@ from model.skeleton import Skeleton
 _EPS = 1e-9
 
 
-# Single-vector helpers: numpy's general cross/quaternion functions cost tens of microseconds on
-# (3,) arrays, and this runs twice a frame inside the 5 ms budget. The arithmetic runs on Python
-# floats (`tolist`): numpy scalar arithmetic is several times slower than float arithmetic.
+# Single-vector helpers on (3,) and (4,) arrays, for the reference path (`two_bone_ik_naive`,
+# `FootContactIKNaive`). The live path uses their tuple twins below (`_f_*`): even these cost a
+# microsecond or more a call in array creation, and the IK runs twice a frame inside the 5 ms budget.
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     ux, uy, uz = u.tolist()
     vx, vy, vz = v.tolist()
@@ -256,7 +256,7 @@ def _two_bone_ik_floats(a: tuple, b: tuple, c: tuple, g_hip_rot: tuple, g_knee_r
     return _f_qnormalize(hip_rot), _f_qnormalize(knee_rot)
 
 
-# Tuple twins of the helpers above, for `two_bone_ik` and `FootContactIK`.
+# Tuple twins of the array helpers above, for `two_bone_ik` and `FootContactIK`: Python floats in and out.
 _qmul_f, _qapply_f = quat_mul_floats, quat_apply_floats
 
 
