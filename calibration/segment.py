@@ -17,8 +17,9 @@ For each frame (N returns in the sensor frame):
 
 A frame of more than ``max_returns`` returns (a depth camera, a 64-128 ring LiDAR) is thinned
 first (``calibration.thinning``): steps 1-6 run on every k-th return plus, while a person is
-followed, the returns in the vertical wedge of directions that held them last frame (at most
-``roi_returns``); on a frame that looks for a person, the stride's candidates seed the returns
+followed, the returns in the wedge of directions that held them last frame (at most
+``roi_returns``, enough for about ``person_returns`` of the person's; the stride then thins to
+``follow_returns``); on a frame that looks for a person, the stride's candidates seed the returns
 between them and their stride neighbours (at most ``roi_returns``), and a person found with fewer
 than ``n_points`` returns grows by its own wedge's candidates inside its box grown by
 ``roi_pad``. ``examined`` lists the returns looked at and ``world_points`` holds theirs only; the
@@ -85,6 +86,7 @@ class SegmentConfig:
     max_returns: int = 12000  # a larger frame is thinned (0: never); above the ML-X grid (10,752 rays)
     roi_returns: int = 3000  # at most this many more, around where the person is
     follow_returns: int = 6000  # while a person is followed, the stride takes at most this many (0: max_returns)
+    person_returns: int = 512  # while following, the wedge's sample aims at this many of the person's (0: roi_returns)
     roi_pad: float = 0.2  # m: the person's box and wedge grow by this for those
     regrow_radius: float = 0.0  # m: returns this near the person join it (0: off; see Segmenter._regrow)
     seed: int = 0
@@ -119,7 +121,7 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
     "nb_neighbors": (0, 1000), "std_ratio": (0.1, 100.0), "cluster_voxel": (0.0, 1.0),
     "max_reps": (1, 1000000), "max_cluster_points": (1, 10000000), "seed": (0, 2**63 - 1),
     "max_returns": (0, 100000000), "roi_returns": (0, 100000000), "follow_returns": (0, 100000000),
-    "roi_pad": (0.0, 2.0),
+    "person_returns": (0, 100000000),    "roi_pad": (0.0, 2.0),
     "regrow_radius": (0.0, 1.0),
 }
 
@@ -184,6 +186,8 @@ class Segmenter:
         self._last_centroid: np.ndarray | None = None  # (2,) world x, z
         self._s_wedge: np.ndarray | None = None  # (2, 3) sensor-frame normals of the wedge around the person
         self._frames_since_seen = 0
+        self._wedge_budget = self.config.roi_returns  # returns the wedge may add (``_next_wedge_budget``)
+        self._wedge_rows = (0, 0)  # (first row, count) of the wedge's returns in this frame's examined ones
 
     # ---------------------------------------------------------------------------------------
 
@@ -243,11 +247,16 @@ class Segmenter:
         if n_invalid == len(ok):
             return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid, examined=look)
         index = np.flatnonzero(candidate)  # rows of world_points
+        person = None if len(index) == 0 else self._choose_person(world_points[index])
+        if person is None and tracked:
+            # not in the wedge nor the thin stride (a jump, someone new): this frame is searched
+            # as if no one were followed (the full stride and its candidates' gaps), once
+            self._s_wedge = None
+            return self.apply(s_points)
         if len(index) == 0:
             return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=look)
 
         n_candidates = len(index)
-        person = self._choose_person(world_points[index])
         if person is None:
             return self._empty(
                 n, world_points, f"no plausible person among {len(index)} foreground returns{dropped}",
@@ -261,6 +270,7 @@ class Segmenter:
                                                                     index)
                 g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
             self._s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
+            self._wedge_budget = self._next_wedge_budget(index) if tracked else c.roi_returns
         if c.regrow_radius > 0:
             index = np.concatenate([index, self._regrow(world_points, index, ok)])
         foreground = np.zeros(n, dtype=bool)
@@ -295,7 +305,8 @@ class Segmenter:
             # the wedge holds the person; the stride only watches the rest of the room
             k = max(k, stride(n, c.follow_returns))
             look, s_look = np.arange(0, n, k), s_points[::k]
-            fine = self._in_wedge(s_points, k, self._s_wedge, s_look)
+            fine = self._in_wedge(s_points, k, self._s_wedge, s_look, self._wedge_budget)
+            self._wedge_rows = (len(look), len(fine))
             return np.concatenate([look, fine]), *self._candidates(np.concatenate([s_look, s_points[fine]])), True
         look, s_look = np.arange(0, n, k), s_points[::k]
         world_points, ok, candidate = self._candidates(s_look)
@@ -326,10 +337,23 @@ class Segmenter:
         return (np.concatenate([look, fine]), np.concatenate([world_points, w_fine]), np.concatenate([ok, ok_fine]),
                 index)
 
+    def _next_wedge_budget(self, index: np.ndarray) -> int:
+        """The wedge's budget for the next frame, from this one's person (rows ``index`` of the
+        examined returns): enough that about ``person_returns`` of its sample are the person's,
+        at most ``roi_returns``. A near person on a depth camera fills half its wedge, and twice
+        the returns the network samples from cost clustering time for nothing; a far one on a
+        sparse sensor keeps the whole budget."""
+        c = self.config
+        first, count = self._wedge_rows
+        share = int(np.count_nonzero(index >= first))  # the person's returns the wedge gave
+        if c.person_returns <= 0 or share == 0:
+            return c.roi_returns
+        return int(np.clip(-(-c.person_returns * count // share), min(c.person_returns, c.roi_returns), c.roi_returns))
+
     def _in_wedge(self, s_points: np.ndarray, k: int, s_normals: np.ndarray,
-                  s_stride: np.ndarray | None = None) -> np.ndarray:
-        """Frame indices of returns in the wedge ``s_normals`` (2, 3, sensor frame) that the
-        stride ``k`` does not take: at most ``roi_returns``, evenly spaced.
+                  s_stride: np.ndarray | None = None, budget: int | None = None) -> np.ndarray:
+        """Frame indices of returns in the wedge ``s_normals`` (K, 3, sensor frame) that the
+        stride ``k`` does not take: at most ``budget`` (default ``roi_returns``), evenly spaced.
 
         A frame of up to ``ORDERED_ABOVE`` x ``max_returns`` returns has every return tested (two
         dot products each). A larger one has the test run on the stride's returns, and then on the
@@ -339,14 +363,15 @@ class Segmenter:
         is gathered and tested. ``s_stride`` may pass ``s_points[::k]`` when the caller has it.
         """
         n = len(s_points)
+        budget = self.config.roi_returns if budget is None else budget
         if n <= ORDERED_ABOVE * self.config.max_returns:
             fine = np.flatnonzero(in_wedge(s_points, s_normals))
             fine = fine[fine % k != 0]
-            return fine[:: stride(len(fine), self.config.roi_returns)]
+            return fine[:: stride(len(fine), budget)]
         s_stride = s_points[::k] if s_stride is None else s_stride
-        fine = _gaps(np.flatnonzero(in_wedge(s_stride, s_normals)), k, n, 2 * self.config.roi_returns)
+        fine = _gaps(np.flatnonzero(in_wedge(s_stride, s_normals)), k, n, 2 * budget)
         fine = fine[in_wedge(s_points[fine], s_normals)]
-        return fine[:: stride(len(fine), self.config.roi_returns)]
+        return fine[:: stride(len(fine), budget)]
 
     def _regrow(self, world_points: np.ndarray, index: np.ndarray, ok: np.ndarray) -> np.ndarray:
         """Rows of ``world_points`` (M, 3), valid (``ok``) and not the person's rows ``index``,
@@ -392,11 +417,16 @@ class Segmenter:
         c = self.config
         voxel, reps = np.arange(len(g_points)), g_points
         size = c.cluster_voxel
+        if size > 0:
+            # the box once, not per voxel size: floor is monotonic, so floor(lo / size) is the
+            # smallest key (an axis-0 reduction of an (M, 3) array costs tens of µs)
+            columns = g_points.T.copy()  # (3, M)
+            lo, hi = columns.min(axis=1), columns.max(axis=1)
         for _ in range(3 if size > 0 else 0):
-            keys = np.floor(g_points / size).astype(np.int64)
-            keys -= keys.min(axis=0)
-            dims = keys.max(axis=0) + 1
-            flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+            key_lo = np.floor(lo / size).astype(np.int64)
+            dims = np.floor(hi / size).astype(np.int64) - key_lo + 1
+            keys = np.floor(columns / size).astype(np.int64) - key_lo[:, None]  # (3, M)
+            flat = (keys[0] * dims[1] + keys[1]) * dims[2] + keys[2]
             _, first, voxel = np.unique(flat, return_index=True, return_inverse=True)
             voxel = voxel.ravel()
             reps = g_points[first]

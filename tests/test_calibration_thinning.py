@@ -43,10 +43,16 @@ def test_wedge_hand_made():
     # the sensor at the origin, a person 3 m along +x: inside within 0.2 m (about 3.8 deg) of it
     g_person = np.array([[3.0, y, z] for y in (0.1, 1.0, 1.7) for z in (-0.2, 0.2)])
     n = wedge_normals(g_person, np.zeros(3), 0.2)
-    assert n.shape == (2, 3) and np.allclose(n[:, 1], 0.0)  # vertical planes
+    assert n.shape == (4, 3) and np.allclose(n[:2, 1], 0.0)  # two vertical sides, a floor and a ceiling
     world = lambda deg, r=3.0, y=1.0: [r * np.cos(np.radians(deg)), y, r * np.sin(np.radians(deg))]  # noqa: E731
     probe = np.array([world(0), world(7.0), world(-7.0), world(9.0), world(180.0), world(0, 6.0, 2.5)])
     assert in_wedge(probe, n).tolist() == [True, True, True, False, False, True]
+    # tilts along +x: the person spans atan2(0.1, 3) - 3.8 deg = -1.9 deg to atan2(1.7, 3) + 3.3 deg = 32.8 deg
+    probe = np.array([world(0, 3.0, 0.0), world(0, 3.0, -0.5), world(0, 3.0, 2.5), world(0, 9.0, 5.0)])
+    assert in_wedge(probe, n).tolist() == [True, False, False, True]
+    # points nearly across their mean direction (one within the pad of the sensor's plane across
+    # it) have no tilt about that direction: the vertical sides only
+    assert wedge_normals(np.array([[0.4, 1.0, 1.0], [3.4, 0.6, -2.8]]), np.zeros(3), 0.2).shape == (2, 3)
     # points all round the sensor have no wedge
     ring = np.array([world(a) for a in range(0, 360, 30)])
     assert wedge_normals(ring, np.zeros(3), 0.2) is None
@@ -94,8 +100,8 @@ def test_a_dense_frame_is_thinned_before_the_background_test(dense):
         counted.background.sizes.clear()
         result = segmenter.apply(points)
         # the first frame looks for the person (its stride candidates seed up to roi_returns more);
-        # the others follow it
-        budget = config.max_returns + (2 if i == 0 else 1) * config.roi_returns
+        # the others follow it, the stride thinned to follow_returns
+        budget = config.max_returns + 2 * config.roi_returns if i == 0 else config.follow_returns + config.roi_returns
         assert sum(counted.background.sizes) <= budget, (i, counted.background.sizes)
         assert result.found and result.examined is not None
         examined = result.examined_mask()
@@ -112,6 +118,39 @@ def test_a_dense_frame_is_thinned_before_the_background_test(dense):
         fp += (result.foreground & ~truth).sum()
         fn += (~result.foreground & truth).sum()
     assert tp / (tp + fp) >= 0.98 and tp / (tp + fn) >= 0.95, (tp, fp, fn)
+
+
+def test_a_followed_person_gets_a_sample_sized_to_the_network(dense):
+    """While following, the wedge's sample aims at person_returns of the person's returns: the
+    person of this walk fills much of its wedge, so the wedge takes fewer returns than with
+    person_returns off, and the person keeps at least the network's 256."""
+    calibration, walk = dense
+    config = SegmentConfig()
+    sized, unsized = Segmenter(calibration, config), Segmenter(calibration, SegmentConfig(person_returns=0))
+    for i, (points, _) in enumerate(walk):
+        a, b = sized.apply(points), unsized.apply(points)
+        assert a.found and b.found
+        if i < 2:
+            continue  # the first frame looks for the person; the second sizes the wedge from it
+        n_stride = -(-len(points) // stride(len(points), config.follow_returns))
+        wedge_a, wedge_b = len(a.examined) - n_stride, len(b.examined) - n_stride
+        assert wedge_a < wedge_b <= config.roi_returns, (i, wedge_a, wedge_b)
+        assert config.n_points <= a.foreground.sum() <= 2 * config.person_returns, (i, a.foreground.sum())
+
+
+def test_a_person_who_leaves_the_wedge_is_searched_for_on_the_same_frame(dense):
+    """A followed person who jumps (a replay that loops, someone new) is outside last frame's
+    wedge, and a stride this thin (1,000 of 131,072 returns, every 132nd: every 46 degrees of a
+    ring) cannot find them: the frame is searched again as if no one were followed."""
+    calibration, walk = dense
+    segmenter = Segmenter(calibration, SegmentConfig(follow_returns=1000))
+    for points, _ in walk[:3]:
+        assert segmenter.apply(points).found
+    points, truth = sy.render(DENSE, T, ROOM, [sy.person(-2.0, 3.0, phase=1.0)], rng=np.random.default_rng(5))
+    result = segmenter.apply(points)
+    assert result.found, result.reason
+    assert truth[result.foreground].mean() >= 0.98 and result.foreground.sum() >= 256
+    assert segmenter.apply(points).found  # and followed from there
 
 
 def test_thinned_finds_what_every_return_finds(dense):
