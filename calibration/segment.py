@@ -65,6 +65,13 @@ def _gaps(members: np.ndarray, k: int, n: int, budget: int) -> np.ndarray:
     return fine[fine < n]
 
 
+def _box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)) of ``points`` (M, 3): reduced along the rows of a (3, M) copy, a tenth
+    of the cost of an axis-0 reduction of the (M, 3) array at a few hundred points."""
+    columns = points.T.copy()
+    return columns.min(axis=1), columns.max(axis=1)
+
+
 @dataclass(frozen=True)
 class SegmentConfig:
     n_points: int = 256
@@ -121,8 +128,7 @@ _SEGMENT_BOUNDS: dict[str, tuple[float, float]] = {
     "nb_neighbors": (0, 1000), "std_ratio": (0.1, 100.0), "cluster_voxel": (0.0, 1.0),
     "max_reps": (1, 1000000), "max_cluster_points": (1, 10000000), "seed": (0, 2**63 - 1),
     "max_returns": (0, 100000000), "roi_returns": (0, 100000000), "follow_returns": (0, 100000000),
-    "person_returns": (0, 100000000),    "roi_pad": (0.0, 2.0),
-    "regrow_radius": (0.0, 1.0),
+    "person_returns": (0, 100000000), "roi_pad": (0.0, 2.0), "regrow_radius": (0.0, 1.0),
 }
 
 
@@ -184,7 +190,7 @@ class Segmenter:
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.config.seed)
         self._last_centroid: np.ndarray | None = None  # (2,) world x, z
-        self._s_wedge: np.ndarray | None = None  # (2, 3) sensor-frame normals of the wedge around the person
+        self._s_wedge: np.ndarray | None = None  # (K, 3) sensor-frame normals of the wedge around the person
         self._frames_since_seen = 0
         self._wedge_budget = self.config.roi_returns  # returns the wedge may add (``_next_wedge_budget``)
         self._wedge_rows = (0, 0)  # (first row, count) of the wedge's returns in this frame's examined ones
@@ -276,7 +282,7 @@ class Segmenter:
         foreground = np.zeros(n, dtype=bool)
         foreground[index if look is None else look[index]] = True
         g_person = world_points[index]
-        centroid = g_person.mean(axis=0)
+        centroid = g_person.T.copy().sum(axis=1) / len(g_person)  # (3,) the mean (see _box)
         self._last_centroid = centroid[[0, 2]]
         self._frames_since_seen = 0
 
@@ -330,7 +336,8 @@ class Segmenter:
             return look, world_points, ok, index
         w_fine, ok_fine, candidate = self._candidates(s_points[fine])
         person = world_points[index]
-        lo, hi = person.min(axis=0) - c.roi_pad, person.max(axis=0) + c.roi_pad
+        lo, hi = _box(person)
+        lo, hi = lo - c.roi_pad, hi + c.roi_pad
         with np.errstate(invalid="ignore"):
             candidate &= ((w_fine >= lo) & (w_fine <= hi)).all(axis=1)
         index = np.concatenate([index, len(look) + np.flatnonzero(candidate)])
@@ -381,7 +388,8 @@ class Segmenter:
         c = self.config
         r = c.regrow_radius
         person = world_points[index]
-        lo, hi = person.min(axis=0) - r, person.max(axis=0) + r
+        lo, hi = _box(person)
+        lo, hi = lo - r, hi + r
         if self._has_floor:
             lo[1] = max(lo[1], c.floor_clearance)
         w = world_points.T  # (3, M): one row a coordinate, compared a row at a time
@@ -463,18 +471,15 @@ class Segmenter:
         order = np.argsort(labels, kind="stable")
         counts = np.bincount(labels[labels >= 0], minlength=n_labels)
         starts = np.concatenate([[0], np.cumsum(counts)]) + int((labels < 0).sum())
-        sorted_points = g_points[order]
-        members, centroids, los, his, plausible = [], [], [], [], []
-        for k in range(n_labels):
-            pts = sorted_points[starts[k] : starts[k + 1]]
-            lo, hi = pts.min(axis=0), pts.max(axis=0)
-            members.append(order[starts[k] : starts[k + 1]])
-            centroids.append(pts.mean(axis=0)[[0, 2]])
-            los.append(lo)
-            his.append(hi)
-            plausible.append(len(pts) >= c.min_cluster_points and self._plausible(lo, hi))
-        centroids, los, his = np.asarray(centroids), np.asarray(los), np.asarray(his)
-        candidates = [k for k in range(n_labels) if plausible[k]]
+        # every cluster's box and centroid in one reduceat each, along the rows of a (3, M) copy
+        columns = g_points[order].T.copy()  # (3, M) sorted by label, the noise first
+        first = starts[:-1]
+        los = np.minimum.reduceat(columns, first, axis=1).T  # (L, 3)
+        his = np.maximum.reduceat(columns, first, axis=1).T
+        centroids = (np.add.reduceat(columns.astype(np.float64), first, axis=1) / counts).T[:, [0, 2]]  # (L, 2)
+        members = [order[starts[k] : starts[k + 1]] for k in range(n_labels)]
+        candidates = [k for k in range(n_labels)
+                      if counts[k] >= c.min_cluster_points and self._plausible(los[k], his[k])]
         if not candidates:
             return None
         chosen = None
