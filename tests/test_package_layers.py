@@ -1,6 +1,6 @@
 """The package graph: each layer imports only the layers below it, and there is no cycle.
 
-    core (model's numpy kinematics: skeleton, rotations, kinematics, bvh, pose, sensor)
+    core (model's numpy kinematics: skeleton, rotations, kinematics, bvh, pose, sensor, angles)
       -> sim -> calibration          model (the network, runtime, smoothing, IK, metrics)
          sim -> sensors (device and file drivers)
            -> tracker (LiveTracker: calibration + model)
@@ -21,7 +21,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("model", "sim", "calibration", "sensors", "tracker", "evaluation", "server")
-CORE = {"model.skeleton", "model.rotations", "model.kinematics", "model.bvh", "model.pose", "model.sensor"}
+CORE = {"model.skeleton", "model.rotations", "model.kinematics", "model.bvh", "model.pose", "model.sensor",
+        "model.angles"}
 
 # unit -> the units it may import (itself included)
 ALLOWED: dict[str, set[str]] = {
