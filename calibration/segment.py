@@ -235,6 +235,11 @@ class Segmenter:
 
     def apply(self, s_points) -> Segmentation:
         """Segment one frame of returns ``s_points`` (N, 3) in the sensor frame."""
+        return self._apply(s_points, thin=True)
+
+    def _apply(self, s_points, *, thin: bool) -> Segmentation:
+        """``apply``; ``thin`` False examines a followed person's frame at the full stride and wedge
+        budget (the second look at a frame the thin one found no one in)."""
         s_points = np.asarray(s_points, dtype=np.float32)
         if s_points.size == 0:
             return self._empty(0, np.zeros((0, 3), np.float32), "empty frame")
@@ -247,7 +252,7 @@ class Segmenter:
             look, tracked = None, False  # look: the frame index of each examined return (None: row i is return i)
             world_points, ok, candidate = self._candidates(s_points)
         else:  # a dense frame: every k-th return, and around where the person was (calibration.thinning)
-            look, world_points, ok, candidate, tracked = self._examine(s_points, k)
+            look, world_points, ok, candidate, tracked = self._examine(s_points, k, thin)
         n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
         if n_invalid == len(ok):
@@ -255,10 +260,13 @@ class Segmenter:
         index = np.flatnonzero(candidate)  # rows of world_points
         person = None if len(index) == 0 else self._choose_person(world_points[index])
         if person is None and tracked:
-            # not in the wedge nor the thin stride (a jump, someone new): this frame is searched
-            # as if no one were followed (the full stride and its candidates' gaps), once
-            self._s_wedge = None
-            return self.apply(s_points)
+            # not in the wedge nor the thin stride (a person cut by the field of view, a jump,
+            # someone new): this frame is looked at again with the full stride and wedge budget,
+            # and if that finds no one either, searched as if no one were followed (the stride's
+            # candidates seed their gaps; a jumped person is outside the wedge)
+            if not thin:
+                self._s_wedge = None
+            return self._apply(s_points, thin=False)
         if len(index) == 0:
             return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=look)
 
@@ -301,17 +309,19 @@ class Segmenter:
             centroid=centroid, examined=look,
         )
 
-    def _examine(self, s_points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    def _examine(self, s_points: np.ndarray, k: int,
+                 thin: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
         """(frame indices (M,), world points (M, 3), valid (M,), candidate (M,), tracked) of the
         returns a thinned frame examines: every k-th, then the wedge around the person followed
-        (tracked), or the stride candidates' gaps when no one is followed."""
+        (tracked; ``thin``: the stride at ``follow_returns`` and the wedge's sized budget), or the
+        stride candidates' gaps when no one is followed."""
         c = self.config
         n = len(s_points)
         if self._s_wedge is not None and self._frames_since_seen < c.lost_after:
             # the wedge holds the person; the stride only watches the rest of the room
-            k = max(k, stride(n, c.follow_returns))
+            k = max(k, stride(n, c.follow_returns)) if thin else k
             look, s_look = np.arange(0, n, k), s_points[::k]
-            fine = self._in_wedge(s_points, k, self._s_wedge, s_look, self._wedge_budget)
+            fine = self._in_wedge(s_points, k, self._s_wedge, s_look, self._wedge_budget if thin else c.roi_returns)
             self._wedge_rows = (len(look), len(fine))
             return np.concatenate([look, fine]), *self._candidates(np.concatenate([s_look, s_points[fine]])), True
         look, s_look = np.arange(0, n, k), s_points[::k]
