@@ -336,6 +336,25 @@ class LegChain:
         return cls(upper, lower, foot, toes)
 
 
+def _checked_arrays(frame: Any, n_joints: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rotations (J, 4), offsets (J, 3), contacts (2,), root position (3,)) of a PoseFrame, float64;
+    ValueError naming what is wrong."""
+    rotations = np.asarray(frame.rotations, dtype=np.float64)
+    offsets = np.asarray(frame.offsets, dtype=np.float64)
+    J = n_joints
+    if rotations.shape != (J, 4) or offsets.shape != (J, 3):
+        raise ValueError(
+            f"FootContactIK: rotations {rotations.shape}, offsets {offsets.shape}; need ({J}, 4), ({J}, 3)"
+        )
+    contacts = np.asarray(frame.contacts, dtype=np.float64).reshape(-1)
+    if contacts.shape != (2,):
+        raise ValueError(f"FootContactIK: contacts shape {contacts.shape}, need (2,)")
+    root = np.asarray(frame.root_position, dtype=np.float64)
+    if not (np.all(np.isfinite(rotations)) and np.all(np.isfinite(offsets)) and np.all(np.isfinite(root))):
+        raise ValueError("FootContactIK: frame has non-finite rotations, offsets or root position")
+    return rotations, offsets, contacts, root
+
+
 class FootContactIK:
     """Causal foot locking on a stream of PoseFrames (see the module docstring for the rule).
 
@@ -420,19 +439,7 @@ class FootContactIK:
 
         Only the leg joints' rotations and positions change; the other positions are the frame's.
         """
-        rotations = np.asarray(frame.rotations, dtype=np.float64)
-        offsets = np.asarray(frame.offsets, dtype=np.float64)
-        J = self.skeleton.n_joints
-        if rotations.shape != (J, 4) or offsets.shape != (J, 3):
-            raise ValueError(
-                f"FootContactIK: rotations {rotations.shape}, offsets {offsets.shape}; need ({J}, 4), ({J}, 3)"
-            )
-        contacts = np.asarray(frame.contacts, dtype=np.float64).reshape(-1)
-        if contacts.shape != (2,):
-            raise ValueError(f"FootContactIK: contacts shape {contacts.shape}, need (2,)")
-        root = np.asarray(frame.root_position, dtype=np.float64)
-        if not (np.all(np.isfinite(rotations)) and np.all(np.isfinite(offsets)) and np.all(np.isfinite(root))):
-            raise ValueError("FootContactIK: frame has non-finite rotations, offsets or root position")
+        rotations, offsets, contacts, root = _checked_arrays(frame, self.skeleton.n_joints)
         l_rot, l_off, contacts = rotations.tolist(), offsets.tolist(), contacts.tolist()
         g_pos, g_rot = self._leg_fk(tuple(root.tolist()), l_off, l_rot)
         predicted = [g_pos[leg.foot] for leg in self.legs]
@@ -535,19 +542,7 @@ class FootContactIKNaive(FootContactIK):
 
         Only the leg joints' rotations and positions change; the other positions are the frame's.
         """
-        rotations = np.asarray(frame.rotations, dtype=np.float64)
-        offsets = np.asarray(frame.offsets, dtype=np.float64)
-        J = self.skeleton.n_joints
-        if rotations.shape != (J, 4) or offsets.shape != (J, 3):
-            raise ValueError(
-                f"FootContactIK: rotations {rotations.shape}, offsets {offsets.shape}; need ({J}, 4), ({J}, 3)"
-            )
-        contacts = np.asarray(frame.contacts, dtype=np.float64).reshape(-1)
-        if contacts.shape != (2,):
-            raise ValueError(f"FootContactIK: contacts shape {contacts.shape}, need (2,)")
-        root = np.asarray(frame.root_position, dtype=np.float64)
-        if not (np.all(np.isfinite(rotations)) and np.all(np.isfinite(offsets)) and np.all(np.isfinite(root))):
-            raise ValueError("FootContactIK: frame has non-finite rotations, offsets or root position")
+        rotations, offsets, contacts, root = _checked_arrays(frame, self.skeleton.n_joints)
         g_pos, g_rot = self._leg_fk(root, offsets, rotations)
         predicted = np.stack([g_pos[leg.foot] for leg in self.legs])
         targets, active = self.targets(predicted, contacts)

@@ -76,8 +76,9 @@ class PoseSmoother:
         self._root_speed = 0.0
         self._offsets: np.ndarray | None = None
 
-    def apply(self, frame: PoseFrame) -> PoseFrame:
-        c, dt = self.config, self.dt
+    def _take(self, frame: PoseFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The frame's (rotations, root position, offsets), float64 and checked; None for the first
+        frame after a reset, which becomes the filter's state and passes through unchanged."""
         rot = np.asarray(frame.rotations, dtype=np.float64)
         root = np.asarray(frame.root_position, dtype=np.float64)
         offsets = np.asarray(frame.offsets, dtype=np.float64)
@@ -86,7 +87,15 @@ class PoseSmoother:
         if self._rot is None:
             self._rot, self._root, self._offsets = rot.copy(), root.copy(), offsets.copy()
             self._rot_speed = np.zeros(len(rot))
+            return None
+        return rot, root, offsets
+
+    def apply(self, frame: PoseFrame) -> PoseFrame:
+        c, dt = self.config, self.dt
+        taken = self._take(frame)
+        if taken is None:
             return frame
+        rot, root, offsets = taken
         # quat_angle and quat_slerp of `PoseSmootherNaive`, sharing the angle between old and new: the
         # same operations on the same values, (J,) where they had (J, 1).
         prev = self._rot
@@ -131,15 +140,10 @@ class PoseSmootherNaive(PoseSmoother):
 
     def apply(self, frame: PoseFrame) -> PoseFrame:
         c, dt = self.config, self.dt
-        rot = np.asarray(frame.rotations, dtype=np.float64)
-        root = np.asarray(frame.root_position, dtype=np.float64)
-        offsets = np.asarray(frame.offsets, dtype=np.float64)
-        if not (np.isfinite(rot).all() and np.isfinite(root).all() and np.isfinite(offsets).all()):
-            raise ValueError("PoseSmoother: frame has non-finite rotations, root position or offsets")
-        if self._rot is None:
-            self._rot, self._root, self._offsets = rot.copy(), root.copy(), offsets.copy()
-            self._rot_speed = np.zeros(len(rot))
+        taken = self._take(frame)
+        if taken is None:
             return frame
+        rot, root, offsets = taken
         a_d = self._a_d
         speed = quat_angle(self._rot, rot) / dt  # (J,)
         self._rot_speed = self._rot_speed + a_d * (speed - self._rot_speed)
