@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -168,6 +169,7 @@ class Sender:
 
         reader = threading.Thread(target=self._read, name="send-source", daemon=True)
         reader.start()
+        previous_handler = self._stop_on_interrupt()
         backoff = BACKOFF_S
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
         self.print(f"send: {self.source.name} -> {self.endpoint}")
@@ -225,6 +227,8 @@ class Sender:
         except KeyboardInterrupt:
             pass
         finally:
+            if previous_handler is not None:
+                signal.signal(signal.SIGINT, previous_handler)
             self._stop.set()
             self.source.close()
             reader.join(2.0)
@@ -235,6 +239,22 @@ class Sender:
         return 0
 
     _last_error: str | None = None
+
+    def _stop_on_interrupt(self):
+        """Ctrl-C (SIGINT) asks the loops to stop, at their next check (0.2 s at most while
+        streaming), instead of raising KeyboardInterrupt wherever the main thread is: raised inside
+        the websocket library's send or close it could leave the process hanging (seen once in
+        CI: killed 15 s after the signal). A second Ctrl-C raises at once. Returns the previous
+        handler (None off the main thread, where signals cannot be handled)."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def interrupt(signum, frame):
+            if self._stop.is_set():
+                raise KeyboardInterrupt
+            self._stop.set()
+
+        return signal.signal(signal.SIGINT, interrupt)
 
     def _stream(self, ws) -> None:
         from server.protocol import encode_lidar_frame

@@ -44,6 +44,31 @@ def _session_file(path: Path, n: int = 30) -> Path:
     return path
 
 
+def test_ctrl_c_asks_the_sender_to_stop_and_a_second_one_raises(tmp_path):
+    """SIGINT sets the stop flag the loops check, so no KeyboardInterrupt is thrown through the
+    websocket library; a second one raises at once; the previous handler comes back after run."""
+    from sensors import open_source
+
+    sender = Sender(open_source(f"replay:{_session_file(tmp_path / 's.npz')}"), "ws://127.0.0.1:9/ws/lidar/x",
+                    SENSOR, print_fn=lambda line: None)
+    before = signal.getsignal(signal.SIGINT)
+    previous = sender._stop_on_interrupt()
+    try:
+        signal.raise_signal(signal.SIGINT)
+        assert sender._stop.is_set() and sender._done()
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert signal.getsignal(signal.SIGINT) is before
+    # off the main thread no handler is installed (signals are only handled there)
+    out = []
+    thread = threading.Thread(target=lambda: out.append(sender._stop_on_interrupt()))
+    thread.start()
+    thread.join()
+    assert out == [None] and signal.getsignal(signal.SIGINT) is before
+
+
 # ---- in process: a real uvicorn with a stand-in model ------------------------------------------
 
 
