@@ -232,16 +232,16 @@ def _two_bone_ik_floats(a: tuple, b: tuple, c: tuple, g_hip_rot: tuple, g_knee_r
     knee_new = math.acos(min(max((l_ab**2 + l_bc**2 - l_at**2) / (2 * l_ab * l_bc), -1.0), 1.0))
     r_hip = _f_rot(axis, hip_new - hip_now)
     r_knee = _f_rot(axis, knee_new - knee_now)
-    hip_rot = _qmul_f(r_hip, g_hip_rot)
-    knee_rot = _qmul_f(r_knee, _qmul_f(r_hip, g_knee_rot))
-    knee = _f_add(a, _qapply_f(r_hip, ab_v))
-    foot = _f_add(knee, _qapply_f(_qmul_f(r_knee, r_hip), bc_v))
+    hip_rot = quat_mul_floats(r_hip, g_hip_rot)
+    knee_rot = quat_mul_floats(r_knee, quat_mul_floats(r_hip, g_knee_rot))
+    knee = _f_add(a, quat_apply_floats(r_hip, ab_v))
+    foot = _f_add(knee, quat_apply_floats(quat_mul_floats(r_knee, r_hip), bc_v))
 
     # 2. Swing
     r_swing = _f_qbetween(_f_sub(foot, a), at)
-    hip_rot = _qmul_f(r_swing, hip_rot)
-    knee_rot = _qmul_f(r_swing, knee_rot)
-    knee = _f_add(a, _qapply_f(r_swing, _f_sub(knee, a)))
+    hip_rot = quat_mul_floats(r_swing, hip_rot)
+    knee_rot = quat_mul_floats(r_swing, knee_rot)
+    knee = _f_add(a, quat_apply_floats(r_swing, _f_sub(knee, a)))
 
     # 3. Twist
     if pole is not None:
@@ -251,15 +251,13 @@ def _two_bone_ik_floats(a: tuple, b: tuple, c: tuple, g_hip_rot: tuple, g_knee_r
         p_dir, p_n = _f_unit((pa[0] - p * at[0], pa[1] - p * at[1], pa[2] - p * at[2]))
         if k_n > 1e-6 and p_n > 1e-6:
             r_twist = _f_rot(at, math.atan2(_f_dot(_f_cross(k_dir, p_dir), at), _f_dot(k_dir, p_dir)))
-            hip_rot = _qmul_f(r_twist, hip_rot)
-            knee_rot = _qmul_f(r_twist, knee_rot)
+            hip_rot = quat_mul_floats(r_twist, hip_rot)
+            knee_rot = quat_mul_floats(r_twist, knee_rot)
     return _f_qnormalize(hip_rot), _f_qnormalize(knee_rot)
 
 
-# Tuple twins of the array helpers above, for `two_bone_ik` and `FootContactIK`: Python floats in and out.
-_qmul_f, _qapply_f = quat_mul_floats, quat_apply_floats
-
-
+# Tuple twins of the array helpers above, for `two_bone_ik` and `FootContactIK`: Python floats in and out
+# (quaternion products and rotations: `model.rotations.quat_mul_floats`, `quat_apply_floats`).
 def _qinv_f(q: tuple) -> tuple:
     return (-q[0], -q[1], -q[2], q[3])
 
@@ -453,16 +451,16 @@ class FootContactIK:
                 hip_rot, knee_rot = _two_bone_ik_floats(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
                                                         self._pole(g_pos, g_rot, leg, l_off))
                 rows += [leg.upper, leg.lower, leg.foot]
-                rots += [_qmul_f(_qinv_f(g_rot[self._parents[leg.upper]]), hip_rot),
-                         _qmul_f(_qinv_f(hip_rot), knee_rot),
-                         _qmul_f(_qinv_f(knee_rot), g_rot[leg.foot])]  # the foot keeps its global rotation
-                knee = _f_add(a, _qapply_f(hip_rot, l_off[leg.lower]))
-                foot_out = _f_add(knee, _qapply_f(knee_rot, l_off[leg.foot]))
+                rots += [quat_mul_floats(_qinv_f(g_rot[self._parents[leg.upper]]), hip_rot),
+                         quat_mul_floats(_qinv_f(hip_rot), knee_rot),
+                         quat_mul_floats(_qinv_f(knee_rot), g_rot[leg.foot])]  # the foot keeps its global rotation
+                knee = _f_add(a, quat_apply_floats(hip_rot, l_off[leg.lower]))
+                foot_out = _f_add(knee, quat_apply_floats(knee_rot, l_off[leg.foot]))
                 joints += [leg.upper, leg.lower, leg.foot]
                 places += [a, knee, foot_out]
                 if leg.toes is not None:
                     joints.append(leg.toes)
-                    places.append(_f_add(foot_out, _qapply_f(g_rot[leg.foot], l_off[leg.toes])))
+                    places.append(_f_add(foot_out, quat_apply_floats(g_rot[leg.foot], l_off[leg.toes])))
             self._gap[i] = _f_sub(foot_out, predicted[i])
             self._prev_foot[i] = foot_out
             self._in_contact[i] = contacts[i] > self.confidence
@@ -483,8 +481,8 @@ class FootContactIK:
             if p < 0:
                 g_pos[j], g_rot[j] = tuple(local), tuple(rotations[j])
             else:
-                g_pos[j] = _f_add(g_pos[p], _qapply_f(g_rot[p], local))
-                g_rot[j] = _qmul_f(g_rot[p], rotations[j])
+                g_pos[j] = _f_add(g_pos[p], quat_apply_floats(g_rot[p], local))
+                g_rot[j] = quat_mul_floats(g_rot[p], rotations[j])
         return g_pos, g_rot
 
     def _pole(self, g_pos: dict, g_rot: dict, leg: LegChain, offsets: list) -> tuple:
@@ -497,7 +495,7 @@ class FootContactIK:
         thigh = _f_unit(ba)[1]
         if _f_unit(bend)[1] > 0.01 * thigh:
             return b
-        forward = _qapply_f(g_rot[leg.foot], offsets[leg.toes]) if leg.toes is not None else (0.0, 0.0, 1.0)
+        forward = quat_apply_floats(g_rot[leg.foot], offsets[leg.toes]) if leg.toes is not None else (0.0, 0.0, 1.0)
         u = _f_unit(forward)[0]
         return (b[0] + u[0] * thigh, b[1] + u[1] * thigh, b[2] + u[2] * thigh)
 

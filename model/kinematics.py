@@ -33,7 +33,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.rotations import matrix_from_quat, quat_apply, quat_from_matrix, quat_mul
+from model.rotations import (
+    matrix_from_quat,
+    quat_apply,
+    quat_apply_floats,
+    quat_from_matrix,
+    quat_mul,
+    quat_mul_floats,
+)
 
 
 def forward_kinematics(
@@ -113,16 +120,11 @@ def fk_positions_quats_floats(tree: tuple, l_translations: list, l_rotations: li
         if p < 0:
             g_pos[j], g_rot[j] = tuple(l_translations[j]), tuple(l_rotations[j])
             continue
-        x, y, z, w = g_rot[p]
-        vx, vy, vz = l_translations[j]
-        tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+        dx, dy, dz = quat_apply_floats(g_rot[p], l_translations[j])
         px, py, pz = g_pos[p]
-        g_pos[j] = (px + (vx + w * tx + (y * tz - z * ty)), py + (vy + w * ty + (z * tx - x * tz)),
-                    pz + (vz + w * tz + (x * ty - y * tx)))
+        g_pos[j] = (px + dx, py + dy, pz + dz)
         if has_children[j]:  # a leaf's global rotation is never used
-            bx, by, bz, bw = l_rotations[j]
-            g_rot[j] = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
-                        w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
+            g_rot[j] = quat_mul_floats(g_rot[p], l_rotations[j])
     return g_pos
 
 
