@@ -27,26 +27,20 @@ def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> l
     return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
 
 
-def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
-                  profile=None) -> dict:
-    """Simulate one clip, run every estimator through the live tracker -> {"pred": {row: arrays}, "gt": arrays}.
+def prepare_clip(clip: Path, *, seed: int, max_frames: int = 0, body: str = "original", profile=None) -> dict:
+    """Simulate one clip, calibrate from its empty-room frames and segment it once -> what every
+    row's tracker runs on: {"segs", "stamps", "gt", "R", "t"} (R, t: calibrated world -> clip world).
 
-    ``estimators``: {row: (estimator, use_ik, smoothing config or None)}. body: the performer
-    ("original": the clip's own; "random": drawn from the seed). profile: the simulated sensor
-    (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it, and `max_frames`
-    counts 20 Hz frames (the same seconds at any rate).
+    body: the performer ("original": the clip's own; "random": drawn from the seed). profile: the
+    simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it,
+    and `max_frames` counts 20 Hz frames (the same seconds at any rate).
     """
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
     from model.bvh import read_bvh
-    from model.kinematics import forward_kinematics
-    from model.pose import local_translations
-    from model.rotations import quat_from_matrix, quat_mul
-    from model.skeleton import bandai_skeleton
     from sim.profiles import get_profile
     from sim.session import simulate_session
     from sim.session_file import SessionFile
-    from tracker import build_tracker
 
     profile = get_profile(profile)
     motion = read_bvh(clip, fps=profile.rate_hz)
@@ -61,10 +55,7 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         from calibration.spherical import calibrate_for_profile
 
         calibration = calibrate_for_profile(frames[:n_empty], profile)
-    stamps = session.timestamps[n_empty:]  # the sensor's clock, for the model's history
     T_clip_cal = session.T_world_sensor @ np.linalg.inv(calibration.T_world_sensor)
-    R, t = T_clip_cal[:3, :3], T_clip_cal[:3, 3]
-    q_R = quat_from_matrix(R)
     gt = {
         "positions": session["gt_joint_positions"][n_empty:],
         "rotations": session["gt_rotations"][n_empty:],
@@ -72,19 +63,38 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         "contacts": session["gt_contacts"][n_empty:],
         "offsets": session["gt_offsets"],
     }
-    out = {}
-    sk = bandai_skeleton()
     # Segmentation does not depend on the estimator: run it once and give every row the same
     # segmented frames, through its own tracker's stages after segmentation (model, smoothing, IK).
     segmenter = Segmenter(calibration)
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
+    return {"segs": segs, "stamps": session.timestamps[n_empty:], "gt": gt, "R": T_clip_cal[:3, :3],
+            "t": T_clip_cal[:3, 3], "rate_hz": profile.rate_hz}
+
+
+def run_rows(prepared: dict, estimators: dict) -> dict:
+    """Every estimator's row over one prepared clip, through its own `tracker.LiveTracker` (the live
+    session's lost/found rule) -> {"pred": {row: arrays}, "gt": arrays}.
+
+    ``estimators``: {row: (estimator, use_ik, smoothing config or None[, body scale])}.
+    """
+    from model.kinematics import forward_kinematics
+    from model.pose import local_translations
+    from model.rotations import quat_from_matrix, quat_mul
+    from model.skeleton import bandai_skeleton
+    from tracker import build_tracker
+
+    R, t = prepared["R"], prepared["t"]
+    q_R = quat_from_matrix(R)
+    segs, stamps = prepared["segs"], prepared["stamps"]
+    out = {}
+    sk = bandai_skeleton()
     for row, (est, use_ik, *rest) in estimators.items():
         config = rest[0] if rest else None
-        config = None if config is None else dataclasses.replace(config, rate_hz=profile.rate_hz)
+        config = None if config is None else dataclasses.replace(config, rate_hz=prepared["rate_hz"])
         scale = rest[1] if len(rest) > 1 else True
         tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False, body_scale=scale)
         # a new tracker resets the estimator first
-        poses = [tracker.track(seg, timestamp=float(t)) for seg, t in zip(segs, stamps, strict=True)]
+        poses = [tracker.track(seg, timestamp=float(ts)) for seg, ts in zip(segs, stamps, strict=True)]
         F = len(poses)
         pos = np.full((F, sk.n_joints, 3), np.nan)
         rot = np.tile(np.array([0.0, 0, 0, 1]), (F, sk.n_joints, 1))
@@ -103,7 +113,14 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
             pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
             rot[k], root[k], contacts[k], offsets[k] = rots, root_w, last.contacts, last.offsets
         out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets}
-    return {"pred": out, "gt": gt}
+    return {"pred": out, "gt": prepared["gt"]}
+
+
+def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
+                  profile=None) -> dict:
+    """Simulate one clip (`prepare_clip`), run every estimator through the live tracker (`run_rows`)
+    -> {"pred": {row: arrays}, "gt": arrays}."""
+    return run_rows(prepare_clip(clip, seed=seed, max_frames=max_frames, body=body, profile=profile), estimators)
 
 
 def cmd_evaluate(argv: list[str]) -> int:

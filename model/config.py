@@ -37,6 +37,12 @@ class MovinConfig:
     experts: int = 8
     gate_hidden: int = 256
     expert_hidden: int = 256
+    # Each frame's cloud and the global features turned into its view frame (`model.viewframe`):
+    # the sensor's ray to the person along +z. Off is the paper's world-heading input.
+    view_frame: bool = False
+    # Foot contacts predicted as logits (trained by binary cross-entropy, decoded by a sigmoid)
+    # instead of normalised labels regressed by L1 (the paper's).
+    contact_logits: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -192,20 +192,33 @@ def decode_pose_naive(
     }
 
 
-class Normaliser:
-    """Per-dimension mean and std of g and x; travels with the weights in the checkpoint."""
+CONTACTS = slice(15, 17)  # the foot contacts in g
 
-    def __init__(self, g_mean, g_std, x_mean, x_std):
-        self.g_mean, self.g_std = np.asarray(g_mean, np.float32), np.maximum(np.asarray(g_std, np.float32), 1e-3)
-        self.x_mean, self.x_std = np.asarray(x_mean, np.float32), np.maximum(np.asarray(x_std, np.float32), 1e-3)
+
+class Normaliser:
+    """Per-dimension mean and std of g and x; travels with the weights in the checkpoint.
+
+    ``floor`` bounds every std from below (a dimension that hardly varies, such as a bone's
+    length in the pelvis' frame, would otherwise weigh its millimetres like another's metres).
+    """
+
+    def __init__(self, g_mean, g_std, x_mean, x_std, floor: float = 1e-3):
+        self.floor = float(floor)
+        self.g_mean, self.g_std = np.asarray(g_mean, np.float32), np.maximum(np.asarray(g_std, np.float32), floor)
+        self.x_mean, self.x_std = np.asarray(x_mean, np.float32), np.maximum(np.asarray(x_std, np.float32), floor)
 
     @classmethod
-    def fit(cls, g: np.ndarray, x: np.ndarray) -> Normaliser:
-        return cls(g.mean(0), g.std(0), x.mean(0), x.std(0))
+    def fit(cls, g: np.ndarray, x: np.ndarray, *, floor: float = 1e-3, contact_logits: bool = False) -> Normaliser:
+        """Statistics of g (F, 17) and x (F, J, 15). With ``contact_logits`` the contacts are left
+        as they are (mean 0, std 1): the network's outputs there are logits, its inputs probabilities."""
+        g_mean, g_std = g.mean(0), g.std(0)
+        if contact_logits:
+            g_mean[CONTACTS], g_std[CONTACTS] = 0.0, 1.0
+        return cls(g_mean, g_std, x.mean(0), x.std(0), floor=floor)
 
     def state(self) -> dict[str, list]:
-        return {k: getattr(self, k).tolist() for k in ("g_mean", "g_std", "x_mean", "x_std")}
+        return {**{k: getattr(self, k).tolist() for k in ("g_mean", "g_std", "x_mean", "x_std")}, "floor": self.floor}
 
     @classmethod
     def from_state(cls, s: dict) -> Normaliser:
-        return cls(s["g_mean"], s["g_std"], s["x_mean"], s["x_std"])
+        return cls(s["g_mean"], s["g_std"], s["x_mean"], s["x_std"], floor=s.get("floor", 1e-3))

@@ -41,10 +41,11 @@ from torch import nn
 
 from model.config import MovinConfig
 from model.cvae import MovinCVAE
-from model.features import Normaliser, PoseDecoder, pose_features
+from model.features import CONTACTS, Normaliser, PoseDecoder, pose_features
 from model.pointops import precompute_groups
 from model.pose import PoseFrame
 from model.skeleton import Skeleton, bandai_skeleton, bandai_tpose_rotations
+from model.viewframe import turn, turn_g
 
 SHIPPED = Path(__file__).parent / "weights" / "movin.pt"
 BACKENDS = ("auto", "onnx", "torchscript", "eager")
@@ -229,6 +230,8 @@ class PoseEstimator:
         self._z_mean = np.zeros((1, self.cfg.latent), np.float32)  # the prior's mean; read only by the graphs
         self._gm, self._gs = np.asarray(norm.g_mean), np.asarray(norm.g_std)
         self._xm, self._xs = np.asarray(norm.x_mean), np.asarray(norm.x_std)
+        self._view = bool(self.cfg.view_frame)
+        self._logits = bool(self.cfg.contact_logits)
         self.backend = _resolve_backend(backend)
         if self.backend == "onnx":
             self._graphs = _OnnxGraphs(self.model, norm, threads=threads or 1)
@@ -256,6 +259,7 @@ class PoseEstimator:
         self._g_prev = np.zeros((1, len(self.norm.g_mean)), np.float32)  # normalised: zeros are the mean pose
         self._x_prev = np.zeros((1,) + self.norm.x_mean.shape, np.float32)
         self._centroid = None
+        self._yaw_prev = None  # the view frame's yaw of the previous pose (None: no previous pose)
 
     def history_frames(self, t: float) -> list[int]:
         """Indices into the buffer of the history frames for a frame at time t (see the module
@@ -295,6 +299,9 @@ class PoseEstimator:
             self._centroid = np.zeros(3)
         centroid = self._centroid
         centred = np.where(valid[:, None], sampled - centroid.astype(np.float32), 0.0).astype(np.float32, copy=False)
+        yaw = math.atan2(centroid[0], centroid[2]) if self._view else 0.0
+        if self._view:  # the cloud in its view frame (model.viewframe): distances, hence groupings, unchanged
+            centred = turn(centred, -yaw)
         groups = precompute_groups(centred, valid, sa1=self.cfg.sa1, sa2=self.cfg.sa2)
         feat = self._graphs.encode(centred[None], *(groups[k][None] for k in ("c1", "g1", "c2", "g2")))
         t = self._steps / HISTORY_RATE_HZ if timestamp is None else float(timestamp)
@@ -308,14 +315,25 @@ class PoseEstimator:
         feats = np.stack([h[1] for h in hist])[None]  # (1, H, P)
         # (1, H, 3): each history frame's centroid from this one's, in float64 and then rounded
         offsets = np.array([[(hx - cx, hy - cy, hz - cz) for _, _, (hx, hy, hz), _ in hist]], np.float32)
+        if self._view:
+            offsets = turn(offsets, -yaw)
+            if self._yaw_prev is not None and self._yaw_prev != yaw:  # the previous pose, seen from this view
+                g_raw = turn_g(self._g_prev[0].astype(np.float64) * self._gs + self._gm, self._yaw_prev - yaw)
+                self._g_prev = ((g_raw - self._gm) / self._gs).astype(np.float32)[None]
         pres = np.array([[float(h[3]) for h in hist]], np.float32)  # (1, H)
         if self.z_mode == "sample":
             z = torch.randn(1, self.cfg.latent, generator=self.generator).numpy()
         else:
             z = self._z_mean
         x_hat, g_hat = self._graphs.generate(feats, offsets, pres, self._x_prev, self._g_prev, z)
+        if self._logits:  # contacts come out as logits and go back in as probabilities (mean 0, std 1)
+            g_hat = g_hat.copy()
+            g_hat[0, CONTACTS] = 1.0 / (1.0 + np.exp(-g_hat[0, CONTACTS]))
         self._x_prev, self._g_prev = x_hat, g_hat
+        self._yaw_prev = yaw
         g = g_hat[0] * self._gs + self._gm
+        if self._view:
+            g = turn_g(g, yaw)  # back to the calibrated world
         x = x_hat[0] * self._xs + self._xm
         return PoseFrame(**self._decode(g, x, centroid))
 

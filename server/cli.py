@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("calibration.cli", "Calibrate ground plane and background from a session."),
     "segment": ("calibration.cli", "Segment the person in every frame of a session."),
     "dataset": ("evaluation.dataset", "Build the training cache from BVH clips."),
-    "train": ("model.cli", "Train the MOVIN model."),
+    "train": ("evaluation.train_cli", "Train the MOVIN model."),
     "send": ("sensors.send", "Stream a sensor or a recording to a server's ingest (docs/sensors.md)."),
     "infer": ("server.offline", "Run the live tracker offline on a session, recording or source, write BVH."),
     "evaluate": ("evaluation.evaluate", "Evaluate on the test split; tables like the paper's."),

@@ -1,0 +1,142 @@
+"""The training campaign's guarantees: exact resume from the state file, the view frame, the live
+validation (deterministic, and the same numbers as `movin evaluate`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.bvh import read_bvh
+from model.config import MovinConfig
+from model.cvae import MovinCVAE
+from model.features import Normaliser, pose_features
+from model.rotations import quat_from_axis_angle, quat_mul
+from model.skeleton import bandai_skeleton
+from model.viewframe import turn, turn_g, view_yaw
+from tests.test_model import synthetic_cache
+
+REPO = Path(__file__).resolve().parents[1]
+CLIP = REPO / "sim" / "assets" / "dataset-1_walk_normal_001.bvh"
+RECIPE = dict(batch=8, rollout=4, lr=3e-3, warmup=2, log_every=1, ckpt_every=3, threads=1, ema=0.9,
+              hist_grad=False, prev_dropout=0.2, cold_start=0.3, w_root=5.0, end_weight=2.0, std_floor=0.01,
+              cond_noise=0.5, sampling_max=1.0, model={"view_frame": True, "contact_logits": True})
+
+
+def _losses(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    """Stopped at step 3 and resumed from the one state file (weights, EMA, bf16 moments, step,
+    RNG), a run gives the losses of one that never stopped, step for step."""
+    from model.train import TrainConfig, train
+
+    synthetic_cache(tmp_path / "cache")
+    common = dict(cache=str(tmp_path / "cache"), steps=6, **RECIPE)
+    train(TrainConfig(out=str(tmp_path / "a"), state=str(tmp_path / "a.pt"), **common))
+    train(TrainConfig(out=str(tmp_path / "b"), state=str(tmp_path / "b.pt"), stop_at=3, **common))
+    assert [e["step"] for e in _losses(tmp_path / "b")] == [1, 2, 3]
+    train(TrainConfig(out=str(tmp_path / "b"), state=str(tmp_path / "b.pt"), **common))
+    a, b = _losses(tmp_path / "a"), _losses(tmp_path / "b")
+    assert [e["step"] for e in b] == [1, 2, 3, 4, 5, 6]
+    for ea, eb in zip(a, b, strict=True):
+        for key in ("loss", "local", "global", "fk", "contact", "root", "kl"):
+            assert ea[key] == eb[key], (ea["step"], key)
+    sa, sb = (torch.load(tmp_path / n, weights_only=False) for n in ("a.pt", "b.pt"))
+    assert sa["step"] == sb["step"] == 6
+    for k, v in sa["ema"].items():
+        torch.testing.assert_close(sb["ema"][k], v, rtol=0, atol=0)
+    moments = [v for st in sa["optimizer"]["state"].values() for k, v in st.items() if k.startswith("exp_avg")]
+    assert moments and all(v.dtype == torch.bfloat16 for v in moments)
+
+
+def test_view_frame_round_trips_clouds_and_features():
+    """Turning by -yaw and back is the identity; the features of a motion turned about the
+    sensor's vertical are the turned features of the motion (x unchanged), and the view frame
+    makes them equal whatever the turn."""
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(256, 3)) + [1.0, 1.0, 3.0]
+    yaw = view_yaw(pts.mean(0))
+    np.testing.assert_allclose(turn(turn(pts, -yaw), yaw), pts, atol=1e-12)
+    ahead = turn(pts.mean(0), -yaw)
+    assert abs(ahead[0]) < 1e-12 and ahead[2] > 0  # the sensor's ray to the person is +z
+
+    m = read_bvh(CLIP, fps=20).slice(0, 40)
+    sk = bandai_skeleton().with_offsets(m.l_translations[0])
+    root, rot = m.l_translations[:, 1] + [0.5, 0.0, 3.0], m.l_rotations
+    centroids = root * [1.0, 0.0, 1.0] + [0.02, 0.0, -0.05]
+    g, x, _ = pose_features(sk, root, rot, np.zeros((40, 2)), centroids)
+    a = 0.7
+    q = quat_from_axis_angle(np.array([0.0, 1.0, 0.0]) * a)
+    rot_t = rot.copy()
+    rot_t[:, 1] = quat_mul(q[None], rot[:, 1])
+    g_t, x_t, _ = pose_features(sk, turn(root, a), rot_t, np.zeros((40, 2)), turn(centroids, a))
+    np.testing.assert_allclose(g_t, turn_g(g, a), atol=2e-5)
+    np.testing.assert_allclose(x_t, x, atol=2e-5)
+    v, v_t = turn_g(g, -view_yaw(centroids)), turn_g(g_t, -view_yaw(turn(centroids, a)))
+    np.testing.assert_allclose(v_t, v, atol=2e-5)
+    np.testing.assert_allclose(turn_g(v, view_yaw(centroids)), g, atol=2e-5)
+
+
+def _view_model() -> tuple[MovinCVAE, Normaliser]:
+    from model.config import G_DIM, LOCAL_JOINTS, X_DIM
+
+    torch.manual_seed(0)
+    model = MovinCVAE(MovinConfig(view_frame=True, contact_logits=True))
+    J = len(LOCAL_JOINTS)
+    rng = np.random.default_rng(0)
+    norm = Normaliser(rng.normal(0, 0.1, G_DIM), np.full(G_DIM, 0.3), rng.normal(0, 0.1, (J, X_DIM)),
+                      np.full((J, X_DIM), 0.2))
+    return model, norm
+
+
+def test_view_frame_estimator_turns_with_the_scene():
+    """A scene turned about the sensor's vertical gives the same poses, turned: the estimator sees
+    each frame from its view, so where the person stands in the field of view does not matter."""
+    from model.runtime import PoseEstimator
+
+    model, norm = _view_model()
+    est = PoseEstimator(model, norm, backend="eager", threads=None)
+    rng = np.random.default_rng(1)
+    frames = [rng.normal(size=(256, 3)).astype(np.float32) * 0.25 + [0.3 + 0.05 * k, 1.0, 3.0] for k in range(8)]
+    valid = np.ones(256, bool)
+    a = 0.9
+    q = quat_from_axis_angle(np.array([0.0, 1.0, 0.0]) * a)
+    est.reset()
+    plain = [est.step(f, valid) for f in frames]
+    est.reset()
+    turned = [est.step(turn(f, a).astype(np.float32), valid) for f in frames]
+    for p, t in zip(plain, turned, strict=True):
+        np.testing.assert_allclose(t.root_position, turn(p.root_position, a), atol=2e-4)
+        np.testing.assert_allclose(t.positions, turn(p.positions, a), atol=2e-4)
+        np.testing.assert_allclose(np.abs(np.sum(t.rotations[1] * quat_mul(q, p.rotations[1]))), 1.0, atol=1e-4)
+        np.testing.assert_allclose(t.rotations[2:], p.rotations[2:], atol=1e-4)
+        assert ((t.contacts >= 0) & (t.contacts <= 1)).all()
+
+
+def test_live_validation_is_deterministic_and_matches_evaluate(tmp_path):
+    """The live validation scores the same clip twice alike, from a fresh prepare or from its
+    cache, and gives the numbers `movin evaluate`'s own path gives on that clip."""
+    from evaluation.evaluate import evaluate_clip
+    from evaluation.live_val import prepare_side, score_side
+    from model.metrics import MetricAccumulator
+    from model.runtime import PoseEstimator
+
+    est = PoseEstimator.from_checkpoint(None, backend="eager", threads=None)
+    prepared = prepare_side([CLIP], seed=11, frames=60, body="random", cache_dir=tmp_path)
+    again = prepare_side([CLIP], seed=11, frames=60, body="random", cache_dir=tmp_path)  # from the cache
+    a, b = score_side(est, prepared), score_side(est, again)
+    assert a["n_frames"] > 40 and np.isfinite(a["joint_pos_cm"])
+    for k in ("joint_pos_cm", "pelvis_pos_cm", "pelvis_rot_deg", "contact_acc_pct"):
+        assert a[k] == b[k], k
+    res = evaluate_clip(CLIP, {"row": (est, False, None)}, seed=11, max_frames=60, body="random")
+    acc = MetricAccumulator(fps=20.0)
+    pred = res["pred"]["row"]
+    acc.add(pred, {**res["gt"], "valid": np.isfinite(pred["root"]).all(axis=1)})
+    ref = acc.result()
+    for k in ("joint_pos_cm", "pelvis_pos_cm", "contact_acc_pct"):
+        assert a[k] == pytest.approx(ref[k], abs=1e-9), k
