@@ -11,12 +11,11 @@ import argparse
 import dataclasses
 import json
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import signal
-import threading
 
 import numpy as np
 import torch
