@@ -27,9 +27,10 @@ def _split_clips(motion_dir: Path, split: str = "clip", side: str = "test") -> l
     return evaluation_clips(find_clips(motion_dir, REPO / "data"), split, side)
 
 
-def prepare_clip(clip: Path, *, seed: int, max_frames: int = 0, body: str = "original", profile=None) -> dict:
-    """Simulate one clip, calibrate from its empty-room frames and segment it once -> what every
-    row's tracker runs on: {"segs", "stamps", "gt", "R", "t"} (R, t: calibrated world -> clip world).
+def prepare_clip(clip, *, seed: int, max_frames: int = 0, body: str = "original", profile=None) -> dict:
+    """Simulate one clip (a BVH path, or a `model.bvh.Motion` at the profile's rate), calibrate
+    from its empty-room frames and segment it once -> what every row's tracker runs on:
+    {"segs", "stamps", "gt", "R", "t", "rate_hz"} (R, t: calibrated world -> clip world).
 
     body: the performer ("original": the clip's own; "random": drawn from the seed). profile: the
     simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it,
@@ -43,7 +44,7 @@ def prepare_clip(clip: Path, *, seed: int, max_frames: int = 0, body: str = "ori
     from sim.session_file import SessionFile
 
     profile = get_profile(profile)
-    motion = read_bvh(clip, fps=profile.rate_hz)
+    motion = clip if not isinstance(clip, str | Path) else read_bvh(clip, fps=profile.rate_hz)
     if max_frames:
         motion = motion.slice(0, int(round(max_frames * profile.rate_hz / 20.0)))
     session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body=body, profile=profile))
@@ -137,9 +138,15 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
                     help="extra rows, e.g. 'without past point clouds=runs/nohist/checkpoint.pt'")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--zero-previous", action="store_true",
+                    help="add a row conditioned on the mean pose every frame (no IK, no smoothing): "
+                         "does the model read the points?")
     ap.add_argument("--no-smoothing", action="store_true", help="score the raw poses (no One Euro filter) in every row")
     ap.add_argument("--max-clips", type=int, default=0, help="at most N clips, evenly spaced over the split's list")
     ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
+    ap.add_argument("--take", type=float, default=0.0, metavar="SECONDS",
+                    help="join the clips into takes of at least SECONDS, each through one tracker, and report "
+                         "the error against time into the take (evaluation.take)")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
@@ -167,6 +174,9 @@ def cmd_evaluate(argv: list[str]) -> int:
     if smooth is not None:
         estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
     estimators["MOVIN (ours), no body scale"] = (main, True, smooth, False)
+    if args.zero_previous:
+        estimators["MOVIN (ours), previous pose zeroed, no IK, no smoothing"] = (
+            PoseEstimator.from_checkpoint(args.checkpoint, previous="zero"), False, None)
     for item in args.ablation:
         name, _, ck = item.partition("=")
         estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
@@ -177,6 +187,8 @@ def cmd_evaluate(argv: list[str]) -> int:
         estimators["non-learned baseline"] = (PointFitBaseline(fps=profile.rate_hz), False, smooth, False)
     from tqdm import tqdm
 
+    if args.take > 0:
+        return _evaluate_takes(args, clips, estimators, body, profile)
     accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
     missing = dict.fromkeys(estimators, 0)
     total = 0
@@ -192,6 +204,12 @@ def cmd_evaluate(argv: list[str]) -> int:
     rows = {row: acc.result() | {"frames_without_pose": missing[row], "frames_total": total}
             for row, acc in accs.items()}
     print(format_table(rows))
+    from evaluation.live_val import group_errors
+
+    for row, r in rows.items():
+        groups = group_errors(r)
+        r["groups_cm"] = groups
+        print(f"{row}: per group MJPE " + ", ".join(f"{g} {v:.2f} cm" for g, v in groups.items()))
     for row in rows:
         print(f"{row}: {missing[row]} of {total} frames had no pose yet (not scored)")
     if args.json:
@@ -200,4 +218,39 @@ def cmd_evaluate(argv: list[str]) -> int:
         Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
     if args.plot:
         plot_per_joint(rows, args.plot)
+    return 0
+
+
+def _evaluate_takes(args, clips: list[Path], estimators: dict, body: str, profile) -> int:
+    """`--take`: the clips joined into long takes, each row through one tracker per take."""
+    from evaluation.take import concat_take, error_over_time, plot_takes, takes_of
+    from model.metrics import MetricAccumulator, format_table
+
+    groups = takes_of(clips, args.take, fps=profile.rate_hz, limit=args.max_clips)
+    if not groups:
+        print(f"evaluate: the clips make no take of {args.take:.0f} s", file=sys.stderr)
+        return 2
+    accs = {row: MetricAccumulator(fps=profile.rate_hz) for row in estimators}
+    over_time: dict[str, list[dict]] = {row: [] for row in estimators}
+    for ti, group in enumerate(groups):
+        take = concat_take(group, fps=profile.rate_hz)
+        prepared = prepare_clip(take, seed=args.seed + ti, body=body, profile=profile)
+        res = run_rows(prepared, estimators)
+        for row, pred in res["pred"].items():
+            valid = np.isfinite(pred["root"]).all(axis=1)
+            accs[row].add(pred, {**res["gt"], "valid": valid})
+            r = error_over_time(pred, res["gt"], fps=profile.rate_hz)
+            r["clips"] = [c.name for c in group]
+            over_time[row].append(r)
+            print(f"take {ti + 1} ({r['seconds']:.0f} s, {len(group)} clips) {row}: MJPE {r['take_cm']:.2f} cm, "
+                  f"first 20 s {r['first_cm']:.2f}, last 20 s {r['last_cm']:.2f} "
+                  f"({r['last_cm'] / r['first_cm']:.2f}x), worst 5 s window {r['worst_ratio']:.2f}x the take")
+    rows = {row: acc.result() for row, acc in accs.items()}
+    print(format_table(rows))
+    if args.json:
+        doc = {"split": args.split, "side": args.side, "body": body, "sensor": profile.name, "take_s": args.take,
+               "rows": rows, "over_time": over_time}
+        Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
+    if args.plot:
+        plot_takes(over_time, args.plot)
     return 0

@@ -213,9 +213,15 @@ class PoseEstimator:
         seed: int = 0,
         threads: int | None = 1,
         backend: str = "auto",
+        previous: str = "own",
     ):
         if z not in ("mean", "sample"):
             raise ValueError(f"z must be 'mean' or 'sample', got {z!r}")
+        if previous not in ("own", "zero"):
+            raise ValueError(f"previous must be 'own' or 'zero', got {previous!r}")
+        # "zero": every frame conditioned on the mean pose instead of the last prediction, a
+        # diagnostic (does the network read the points, or coast on its previous output?)
+        self._zero_previous = previous == "zero"
         if threads:
             torch.set_num_threads(threads)
         self.model = model.eval()
@@ -329,8 +335,9 @@ class PoseEstimator:
         if self._logits:  # contacts come out as logits and go back in as probabilities (mean 0, std 1)
             g_hat = g_hat.copy()
             g_hat[0, CONTACTS] = 1.0 / (1.0 + np.exp(-g_hat[0, CONTACTS]))
-        self._x_prev, self._g_prev = x_hat, g_hat
-        self._yaw_prev = yaw
+        if not self._zero_previous:
+            self._x_prev, self._g_prev = x_hat, g_hat
+            self._yaw_prev = yaw
         g = g_hat[0] * self._gs + self._gm
         if self._view:
             g = turn_g(g, yaw)  # back to the calibrated world
