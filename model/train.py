@@ -80,6 +80,9 @@ class TrainConfig:
     prev_dropout: float = 0.0  # probability, each rollout step, that the previous pose is dropped (the mean pose)
     hist_grad: bool = True  # False: frames seen only as history are encoded without gradient
     ema: float = 0.0  # decay of an exponential moving average of the weights (0: none); validated and exported
+    # Two-stage training: the frame encoder frozen, its outputs computed once for every cached frame
+    # (`encoder_features`), and only the history fusion, embeddings and decoder trained on them.
+    frozen_encoder: bool = False
     # --- validation through the live path (evaluation.live_val; `movin train` sets it up) ---
     val_every: int = 0  # steps between live validations (0: at every checkpoint)
     val_clips: int = 8  # clips per validation side (style val and clip val, random bodies)
@@ -176,6 +179,7 @@ class Batcher:
         self.history = np.array(cfg.history)
         self.view = bool(cfg.view_frame)
         self.yaw = view_yaw(cache.data["centroids"]) if self.view else None  # (F,) each frame's view
+        self.feats: np.ndarray | None = None  # (F, P) a frozen encoder's outputs (`encoder_features`)
 
     def sample(self) -> dict[str, torch.Tensor]:
         B, T = self.tcfg.batch, self.tcfg.rollout
@@ -191,19 +195,23 @@ class Batcher:
         inverse = np.searchsorted(own, hist)
         in_rest = ~np.isin(hist, own)
         inverse[in_rest] = len(own) + np.searchsorted(rest, hist[in_rest])
-        points = d["points"][frames].astype(np.float32)
+        points = d["points"][frames].astype(np.float32) if self.feats is None else None
         offsets_c = d["centroids"][hist] - d["centroids"][steps][..., None, :]
         g, g_prev = d["g"][steps], d["g"][t0 - 1]
         dyaw = np.zeros((B, T), np.float32)
         if self.view:  # every frame in its own view; the history's offsets and the poses in the current one
             yaw = self.yaw
-            points = turn(points, -yaw[frames][:, None])
+            if points is not None:
+                points = turn(points, -yaw[frames][:, None])
             offsets_c = turn(offsets_c, -yaw[steps][..., None])
             g = turn_g(g, -yaw[steps])
             g_prev = turn_g(g_prev, -yaw[t0])
             dyaw[:, 1:] = yaw[steps[:, :-1]] - yaw[steps[:, 1:]]  # the previous step's view into this one's
         t = lambda a, dt=torch.float32: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)
+        if self.feats is not None:  # a frozen encoder: its outputs, computed once
+            points = np.zeros((len(frames), 0, 3), np.float32)
         return {
+            "feats": t(self.feats[frames]) if self.feats is not None else torch.zeros(0),
             "points": t(points),
             "c1": t(d["c1"][frames], torch.long), "g1": t(d["g1"][frames], torch.long),
             "c2": t(d["c2"][frames], torch.long), "g2": t(d["g2"][frames], torch.long),
@@ -216,6 +224,25 @@ class Batcher:
             "dyaw": t(dyaw),  # (B, T)
             "bone": t(d["offsets"][steps[:, 0]]),  # (B, J, 3)
         }
+
+
+@torch.no_grad()
+def encoder_features(encoder: nn.Module, cache: Cache, cfg: MovinConfig, chunk: int = 512) -> np.ndarray:
+    """The frame encoder's output (F, P) for every frame of ``cache`` (in its view frame when
+    ``cfg.view_frame``), float32: what a frozen encoder gives each time the frame is drawn."""
+    d = cache.data
+    yaw = view_yaw(d["centroids"]) if cfg.view_frame else None
+    out = []
+    encoder = encoder.eval()
+    dev = next(encoder.parameters()).device
+    for a in range(0, cache.n_frames, chunk):
+        sl = slice(a, min(a + chunk, cache.n_frames))
+        pts = d["points"][sl].astype(np.float32)
+        if yaw is not None:
+            pts = turn(pts, -yaw[sl][:, None])
+        args = [torch.as_tensor(pts)] + [torch.as_tensor(d[k][sl], dtype=torch.long) for k in ("c1", "g1", "c2", "g2")]
+        out.append(encoder(*(a.to(dev) for a in args)).float().cpu().numpy())
+    return np.concatenate(out)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -289,6 +316,8 @@ class Trainer:
         """Every unique frame's feature (U, P); without ``hist_grad`` the frames seen only as
         history (after the first ``n_own``) without gradient."""
         m = self.model
+        if batch["feats"].numel():  # the frozen encoder's cached outputs
+            return batch["feats"]
         args = [batch[k] for k in ("points", "c1", "g1", "c2", "g2")]
         n_own = int(batch["n_own"])
         with self.autocast():
@@ -404,6 +433,7 @@ def plot_curves(history: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    history = [h for h in history if "loss" in h]
     if not history:
         return
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -427,17 +457,23 @@ def plot_curves(history: list[dict], path: Path) -> None:
 
 
 class EMA:
-    """An exponential moving average of a model's weights (float32, on the model's device)."""
+    """An exponential moving average of a model's weights (float32, on the model's device).
 
-    def __init__(self, model: nn.Module, decay: float):
+    The decay warms up as min(decay, (1 + n) / (10 + n)) after n updates, so the average does not
+    keep the initial weights for thousands of steps (0.999**400 of them would still be 67 %)."""
+
+    def __init__(self, model: nn.Module, decay: float, updates: int = 0):
         self.decay = float(decay)
+        self.updates = int(updates)
         self.shadow = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        decay = min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
+        self.updates += 1
         for k, v in model.state_dict().items():
             if v.dtype.is_floating_point:
-                self.shadow[k].mul_(self.decay).add_(v.detach().float(), alpha=1.0 - self.decay)
+                self.shadow[k].mul_(decay).add_(v.detach().float(), alpha=1.0 - decay)
             else:
                 self.shadow[k].copy_(v)
 
@@ -506,11 +542,11 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
     model = MovinCVAE(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     start, history, norm, wall0, best = 0, [], None, 0.0, None
-    ema_state = None
+    ema_state, ema_updates = None, 0
     if ckpt_path.exists():  # resume
         ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         model.load_state_dict(ck["state_dict"])
-        ema_state = ck.get("ema")
+        ema_state, ema_updates = ck.get("ema"), ck.get("ema_updates", start)
         start, history, wall0 = ck["step"], ck.get("history", []), ck.get("wall_seconds", 0.0)
         best = ck.get("best")
         norm = Normaliser.from_state(ck["normaliser"])
@@ -537,11 +573,18 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
                     if torch.is_tensor(v) and k != "step":
                         state[k] = v.to(device)
         del ck
-    ema = EMA(model, tcfg.ema) if tcfg.ema > 0 else None
+    ema = EMA(model, tcfg.ema, updates=ema_updates) if tcfg.ema > 0 else None
     if ema is not None and ema_state is not None:
         ema.shadow = {k: v.float().to(device) for k, v in ema_state.items()}
     trainer = Trainer(model, norm, tcfg, device)
     batcher = Batcher(cache, cfg, tcfg, rng)
+    if tcfg.frozen_encoder:
+        t_enc = time.time()
+        for p in model.frame_encoder.parameters():
+            p.requires_grad_(False)
+        batcher.feats = encoder_features(model.frame_encoder, cache, cfg)
+        model.frame_encoder.to(device)
+        print(f"train: frozen encoder, {cache.n_frames} frames encoded once in {time.time() - t_enc:.1f} s")
     val_batches = None
     if val is not None:
         vb = Batcher(val, cfg, tcfg, np.random.default_rng(1234))
@@ -580,6 +623,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
         }
         if ema is not None:
             extra["ema"] = {k: v.detach().cpu() for k, v in ema.shadow.items()}
+            extra["ema_updates"] = ema.updates
         if tcfg.state:
             extra["rng"] = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
         save_checkpoint(ckpt_path, model, norm, extra)

@@ -140,3 +140,36 @@ def test_live_validation_is_deterministic_and_matches_evaluate(tmp_path):
     ref = acc.result()
     for k in ("joint_pos_cm", "pelvis_pos_cm", "contact_acc_pct"):
         assert a[k] == pytest.approx(ref[k], abs=1e-9), k
+
+
+def test_frozen_encoder_cache_gives_the_encoders_features(tmp_path):
+    """The features computed once for a frozen encoder are the encoder's on those frames (in the
+    view frame), and a rollout on them has the loss of one that runs the encoder."""
+    from model.train import Batcher, Cache, TrainConfig, Trainer, encoder_features, normaliser_from
+
+    synthetic_cache(tmp_path / "cache")
+    cache = Cache(tmp_path / "cache" / "train")
+    cfg = MovinConfig(view_frame=True, contact_logits=True)
+    torch.manual_seed(0)
+    model = MovinCVAE(cfg).eval()
+    feats = encoder_features(model.frame_encoder, cache, cfg, chunk=17)
+    assert feats.shape == (cache.n_frames, cfg.point_channels) and feats.dtype == np.float32
+    d = cache.data
+    pick = np.array([0, 5, 59, 60, 119])
+    pts = turn(d["points"][pick].astype(np.float32), -view_yaw(d["centroids"][pick])[:, None])
+    with torch.no_grad():
+        ref = model.frame_encoder(torch.as_tensor(pts), *(torch.as_tensor(d[k][pick], dtype=torch.long)
+                                                           for k in ("c1", "g1", "c2", "g2"))).numpy()
+    np.testing.assert_allclose(feats[pick], ref, rtol=1e-5, atol=1e-6)
+    tcfg = TrainConfig(batch=4, rollout=3, **{k: v for k, v in RECIPE.items() if k not in ("batch", "rollout")})
+    norm = normaliser_from(cache, tcfg, cfg)
+    losses = []
+    for frozen in (False, True):
+        b = Batcher(cache, cfg, tcfg, np.random.default_rng(3))
+        if frozen:
+            b.feats = feats
+        torch.manual_seed(1)
+        with torch.no_grad():
+            loss, _ = Trainer(model, norm, tcfg).rollout_loss(b.sample(), 0.5, np.random.default_rng(4))
+        losses.append(float(loss))
+    assert losses[1] == pytest.approx(losses[0], rel=1e-5)
