@@ -76,7 +76,8 @@ def error_over_time(pred: dict, gt: dict, fps: float = 20.0) -> dict:
     take = mjpe(0, F)
     return {"t_s": [s / fps for s in starts], "mjpe_cm": windows, "first_cm": mjpe(0, min(e, F)),
             "last_cm": mjpe(max(0, F - e), F), "take_cm": take,
-            "worst_ratio": float(np.nanmax(windows) / take) if windows else float("nan"), "seconds": F / fps}
+            "worst_ratio": float(np.nanmax(windows) / take) if windows and take > 0 else float("nan"),
+            "seconds": F / fps}
 
 
 def plot_takes(results: dict[str, list[dict]], path: str | Path) -> Path:

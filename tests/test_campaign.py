@@ -173,3 +173,34 @@ def test_frozen_encoder_cache_gives_the_encoders_features(tmp_path):
             loss, _ = Trainer(model, norm, tcfg).rollout_loss(b.sample(), 0.5, np.random.default_rng(4))
         losses.append(float(loss))
     assert losses[1] == pytest.approx(losses[0], rel=1e-5)
+
+
+def test_takes_join_clips_in_place_and_measure_error_over_time():
+    """A take is its clips back to back, each re-centred on the first one's mean place; a perfect
+    prediction has no error in any window, and an error that grows with time shows in the last 20 s."""
+    from evaluation.take import concat_take, error_over_time
+
+    clips = [CLIP, REPO / "sim" / "assets" / "dataset-1_byebye_normal_001.bvh"]
+    parts = [read_bvh(c, fps=20) for c in clips]
+    take = concat_take(clips)
+    assert take.n_frames == sum(p.n_frames for p in parts)
+    a = parts[0].n_frames
+    np.testing.assert_allclose(take.l_translations[a:, 1, [0, 2]].mean(0), take.l_translations[:a, 1, [0, 2]].mean(0),
+                               atol=1e-9)
+    np.testing.assert_array_equal(take.l_rotations[a:], parts[1].l_rotations)
+
+    F = 900  # 45 s at 20 Hz
+    sk = bandai_skeleton()
+    m = read_bvh(CLIP, fps=20)
+    idx = np.arange(F) % m.n_frames
+    gt = {"positions": m.global_positions()[idx], "rotations": m.l_rotations[idx], "root": m.l_translations[idx, 1],
+          "contacts": np.zeros((F, 2)), "offsets": sk.offsets}
+    pred = {"positions": gt["positions"].copy(), "rotations": gt["rotations"].copy(), "root": gt["root"].copy(),
+            "contacts": np.zeros((F, 2)), "offsets": np.repeat(sk.offsets[None], F, axis=0)}
+    r = error_over_time(pred, gt)
+    assert len(r["mjpe_cm"]) == 9 and max(r["mjpe_cm"]) < 1e-6 and r["seconds"] == 45.0
+    drift = np.linspace(0.0, 0.2, F)[:, None]  # the pelvis frame's positions drift away with time
+    pred["positions"] = gt["positions"] + np.concatenate([np.zeros((F, 1)), drift, np.zeros((F, 1))], 1)[:, None]
+    pred["positions"][:, :2] = gt["positions"][:, :2]  # joint_Root and the pelvis stay true
+    r = error_over_time(pred, gt)
+    assert r["last_cm"] > 2 * r["first_cm"] > 0 and np.all(np.diff(r["mjpe_cm"]) > 0)
