@@ -164,19 +164,25 @@ class Calibration:
     # ---- files -----------------------------------------------------------------------------
 
     def save(self, path: str | Path) -> Path:
-        """Write ``path`` (JSON) and, with a background, ``<stem>.background.npz`` beside it."""
+        """Write ``path`` (JSON) and, with a background, ``<stem>.background.npz`` beside it.
+
+        Both files are written in full before either replaces the old one, so a write that fails
+        (a full disk) leaves the previous calibration as it was, never a new background beside the
+        old document; the ``OSError`` is raised."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         doc = self.to_dict(inline_background=False)
+        files: list[tuple[Path, bytes]] = []
         if self.background is not None:
             npz_path = path.with_name(path.stem + ".background.npz")
             buffer = io.BytesIO()
             np.savez(buffer, **self.background.to_arrays())
             payload = buffer.getvalue()
-            atomic_write(npz_path, payload)
+            files.append((npz_path, payload))
             doc["background"]["file"] = npz_path.name
             doc["background"]["sha256"] = hashlib.sha256(payload).hexdigest()
-        atomic_write(path, (json.dumps(doc, indent=2) + "\n").encode())
+        files.append((path, (json.dumps(doc, indent=2) + "\n").encode()))
+        atomic_write_all(files)
         return path
 
     @classmethod
@@ -204,16 +210,27 @@ def _inline_data(values: np.ndarray) -> list:
 
 
 def atomic_write(path: Path, payload: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    atomic_write_all([(path, payload)])
+
+
+def atomic_write_all(files: list[tuple[Path, bytes]]) -> None:
+    """Write every (path, payload) to a temporary file beside it, then rename them all into place
+    (renaming needs no free space); if any write fails, no file is replaced and the error is raised."""
+    temps: list[str] = []
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        for path, payload in files:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            temps.append(tmp)
+            with os.fdopen(fd, "wb") as f:
+                f.write(payload)
+                f.flush()
+                os.fsync(f.fileno())
+        for (path, _), tmp in zip(files, temps, strict=True):
+            os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for tmp in temps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         raise
 
 

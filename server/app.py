@@ -7,6 +7,7 @@ lower layers raise become HTTP statuses here and only here, in one table (``HTTP
     CalibrationError (bad document, no floor in view), RecordingError    -> 422
     SessionBusy, InvalidTransition, server.errors.Conflict                -> 409
     server.errors.NotFound (unknown sensor or recording)                  -> 404
+    server.errors.InsufficientStorage (data disk full)                     -> 507
     server.errors.Failed                                                  -> 500
 
 Outputs plug into the hub: ``server.viewer``, ``server.recordings`` and ``server.vmc`` each expose
@@ -36,14 +37,14 @@ from starlette.concurrency import run_in_threadpool
 
 from calibration.calibrator import resolve_profile
 from calibration.errors import CalibrationError
-from server import ingest, stream, validation
+from server import ingest, storage, stream, validation
 from server.auth import authorize_websocket, require_token
-from server.errors import Conflict, Failed, NotFound
+from server.errors import Conflict, Failed, InsufficientStorage, NotFound, storage_error
 from server.hub import Hub
 from server.limits import RequestGuard, body_limits
 from server.metrics import Metrics, labels
 from server.protocol import PROTOCOL_VERSION, skeleton_message
-from server.recorder import RecordingError
+from server.recorder import RecordingError, describe_error
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
 from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
@@ -55,7 +56,7 @@ OUTPUT_MODULES = ("server.viewer", "server.recordings", "server.vmc")
 
 HTTP_STATUS: dict[type[Exception], int] = {
     NotFound: 404, Conflict: 409, SessionBusy: 409, InvalidTransition: 409,
-    CalibrationError: 422, RecordingError: 422, Failed: 500,
+    CalibrationError: 422, RecordingError: 422, InsufficientStorage: 507, Failed: 500,
 }
 
 EstimatorFactory = Callable[[], tuple[Estimator, PoseFilter | None]]  # () -> (estimator, ik or None)
@@ -85,6 +86,8 @@ class Server:
         self._clients: Counter[tuple[str, str]] = Counter()
         self.sources: list[Any] = []
         self.skeleton = None
+        self.free_bytes: Callable[[Any], int] = storage.free_bytes  # the data disk (tests give a fake)
+        self.busy: list[Callable[[str], bool]] = []  # sensor -> True while an output needs its session
         self.metrics.add_collector(self._gauges)
 
     # --- model -----------------------------------------------------------------------------------
@@ -160,6 +163,77 @@ class Server:
         for session in self.sessions_list():
             session.stop()
 
+    def idle_sessions(self, now: float | None = None) -> list[Session]:
+        """Take out the sessions of departed sensors: no driver connected, no frame, no capture and
+        no output needing them for ``session_idle_s``. Their calibrations stay on disk, loaded again
+        when the sensor comes back. Runs on the event loop, where ingest takes a session and claims
+        it without yielding in between, so a sensor that reconnects gets a live session or a new
+        one, never an evicted one. The caller stops what it gets (``retire``)."""
+        now = time.time() if now is None else now
+        if not self._create_lock.acquire(blocking=False):
+            return []  # a session is being created (seconds): next round
+        try:
+            out = []
+            for session in self.sessions_list():
+                job = session.last_job()
+                if (session.source not in (None, "websocket") or session.ingest_owner is not None
+                        or (job is not None and job.status in ("capturing", "fitting"))
+                        or now - session.active_at() < self.settings.session_idle_s
+                        or any(busy(session.sensor) for busy in self.busy)):
+                    continue
+                with self._lock:
+                    self._sessions.pop(session.sensor, None)
+                out.append(session)
+            return out
+        finally:
+            self._create_lock.release()
+
+    def retire(self, session: Session) -> None:
+        """Stop an evicted session and keep its model instance for the next sensor (one spare)."""
+        session.stop()
+        estimator, ik = session.tracker.estimator, session.tracker.ik
+        for part in (estimator, ik):
+            reset = getattr(part, "reset", None)
+            if callable(reset):
+                reset()
+        with self._lock:
+            if not self._spare:
+                self._spare.append((estimator, ik))
+        self.metrics.inc("movin_sessions_evicted_total")
+        log.info("session %s closed: no frames for %g s (its calibration stays on disk)", session.sensor,
+                 self.settings.session_idle_s)
+
+    def disk(self) -> dict[str, Any]:
+        """The data disk's free space and the warning of ``/api/health``."""
+        data_dir = str(self.settings.data_dir)
+        try:
+            free = int(self.free_bytes(self.settings.data_dir))
+        except OSError as e:
+            return {"data_dir": data_dir, "free_bytes": None,
+                    "warning": f"cannot read the free space of {data_dir}: {describe_error(e)}"}
+        warning = None
+        if free < self.settings.low_space_bytes:
+            warning = (f"low disk space: {storage.human_bytes(free)} free in {data_dir} (warned below "
+                       f"{storage.human_bytes(self.settings.low_space_bytes)}); recordings do not start below "
+                       f"{storage.human_bytes(self.settings.min_free_bytes)}")
+        return {"data_dir": data_dir, "free_bytes": free, "warning": warning}
+
+    def not_saved(self, sensor: str, error: OSError, session: Session | None) -> Exception:
+        """The error of a calibration that could not be written: what, why, and what is in force."""
+        previous = (session.calibration if session is not None else self.calibrator.load(sensor)) is not None
+        keeps = "its previous calibration stays in force" if previous else "the sensor stays uncalibrated"
+        log.error("calibration of %s could not be saved in %s: %s", sensor, self.calibrator.directory,
+                  describe_error(error))
+        return storage_error(f"the calibration of {sensor!r} could not be saved in {self.calibrator.directory}; "
+                             f"it is not in force ({keeps})", error,
+                             free=f"{storage.human_bytes(self._free_or_zero())} free")
+
+    def _free_or_zero(self) -> int:
+        try:
+            return int(self.free_bytes(self.settings.data_dir))
+        except OSError:
+            return 0
+
     # --- clients ---------------------------------------------------------------------------------
 
     def client_opened(self, sensor: str, kind: str) -> None:
@@ -192,6 +266,9 @@ class Server:
                        1.0 if session.state == state else 0.0)
             yield "movin_session_queue_depth", labels(sensor=session.sensor), session.queue_depth()
         yield "movin_uptime_seconds", (), time.time() - self.started
+        free = self.disk()["free_bytes"]
+        if free is not None:
+            yield "movin_data_free_bytes", (), free
 
     def describe(self, session: Session) -> dict[str, Any]:
         info = session.describe()
@@ -210,6 +287,10 @@ class Health(BaseModel):
     protocol: int
     uptime_s: float
     sensors: int
+    data_dir: str
+    free_bytes: int | None = Field(None, description="Free bytes on the data directory's filesystem.")
+    warnings: list[str] = Field(default_factory=list, description="What needs attention before it fails: "
+                                "low disk space (below low_space_bytes).")
 
 
 class SensorInfo(BaseModel):
@@ -298,9 +379,11 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
             server.sources.append(source)
         for callback in [*server.on_startup, *app.router.on_startup]:
             await _call(callback)
+        evictor = asyncio.ensure_future(_evict_idle_sessions(server))
         try:
             yield
         finally:
+            evictor.cancel()
             for callback in [*server.on_shutdown, *app.router.on_shutdown]:
                 try:
                     await _call(callback)
@@ -316,15 +399,42 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
     app.state.movin = server
     app.state.hub = server.hub
     # The token and the body size are checked before a route reads the body (server.limits).
+    # So is the Origin of a browser page on another site (server.limits; docs/server.md, Security).
     app.add_middleware(RequestGuard, token=settings.token, max_body_bytes=settings.max_body_bytes,
-                       limits=body_limits(settings))
+                       limits=body_limits(settings), allowed_origins=settings.allowed_origins,
+                       metrics=server.metrics)
     validation.install(app)
     for error, status in HTTP_STATUS.items():
         app.add_exception_handler(error, _status_handler(status))
     app.include_router(_api(server))
     _websockets(app, server)
     _install_outputs(app, server)
+    _head_routes(app)
     return app
+
+
+def _head_routes(app: FastAPI) -> None:
+    """``HEAD`` on every ``GET`` route (uvicorn sends the headers only), kept out of the OpenAPI
+    document: FastAPI routes answer only the methods they declare, so a monitor's ``HEAD
+    /api/health`` would get 405."""
+    from fastapi.routing import APIRoute
+
+    for route in list(app.router.routes):
+        if isinstance(route, APIRoute) and "GET" in route.methods and "HEAD" not in route.methods:
+            app.router.routes.append(APIRoute(
+                route.path, route.endpoint, methods=["HEAD"], name=f"{route.name}_head", include_in_schema=False,
+                response_model=route.response_model, status_code=route.status_code,
+                response_class=route.response_class, dependencies=route.dependencies,
+                dependency_overrides_provider=route.dependency_overrides_provider))
+
+
+async def _evict_idle_sessions(server: Server) -> None:
+    """Every so often (a quarter of ``session_idle_s``, 0.5 to 30 s), close departed sensors' sessions."""
+    period = min(max(server.settings.session_idle_s / 4, 0.5), 30.0)
+    while True:
+        await asyncio.sleep(period)
+        for session in server.idle_sessions():
+            await run_in_threadpool(server.retire, session)
 
 
 def _status_handler(status: int) -> Callable[[Any, Exception], Any]:
@@ -368,8 +478,11 @@ def _api(server: Server) -> APIRouter:
 
     @router.get("/health", response_model=Health, tags=["server"])
     def health() -> dict[str, Any]:
+        disk = server.disk()
         return {"status": "ok", "version": VERSION, "protocol": PROTOCOL_VERSION,
-                "uptime_s": round(time.time() - server.started, 3), "sensors": len(server.sessions_list())}
+                "uptime_s": round(time.time() - server.started, 3), "sensors": len(server.sessions_list()),
+                "data_dir": disk["data_dir"], "free_bytes": disk["free_bytes"],
+                "warnings": [disk["warning"]] if disk["warning"] else []}
 
     @router.get("/sensors", response_model=list[SensorInfo], tags=["sensors"])
     def sensors() -> list[dict[str, Any]]:
@@ -399,7 +512,10 @@ def _api(server: Server) -> APIRouter:
         session = server.session(sensor)
         if session is not None:
             _busy_guard(session)
-        server.calibrator.save(sensor, calibration)
+        try:
+            server.calibrator.save(sensor, calibration)
+        except OSError as e:
+            raise server.not_saved(sensor, e, session) from None
         if session is not None:
             session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
@@ -421,7 +537,8 @@ def _api(server: Server) -> APIRouter:
     @router.post("/sensors/{sensor}/calibration/ground", response_model=CalibrationSummary,
                  tags=["calibration"], dependencies=[Depends(require_token)],
                  responses={404: {"description": "Sensor not connected"}, 409: {"description": "No frames"},
-                            422: {"description": "No floor in view"}})
+                            422: {"description": "No floor in view"},
+                            507: {"description": "Data disk full: not saved, not in force"}})
     async def estimate_ground(
         sensor: str = SensorName, request: GroundRequest = Body(default_factory=_defaults(GroundRequest)),
     ) -> dict[str, Any]:
@@ -431,8 +548,11 @@ def _api(server: Server) -> APIRouter:
             raise HTTPException(409, f"sensor {sensor!r} has sent no frames yet")
         _busy_guard(session)
         params = request.model_dump(exclude={"frames"})
-        calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
-                                              ground=True, background=False, profile=session.profile, **params)
+        try:
+            calibration = await run_in_threadpool(server.calibrator.fit, sensor, frames, base=session.calibration,
+                                                  ground=True, background=False, profile=session.profile, **params)
+        except OSError as e:  # fitted, but not saved: not applied either
+            raise server.not_saved(sensor, e, session) from None
         session.set_calibration(calibration)
         return _summary(server, sensor, calibration)
 
@@ -454,7 +574,7 @@ def _api(server: Server) -> APIRouter:
                 await asyncio.sleep(0.02)
         info = job.describe()
         if job.status == "failed":
-            raise HTTPException(422, f"background capture failed: {job.error}")
+            raise HTTPException(507 if job.no_space else 422, f"background capture failed: {job.error}")
         if job.status == "done":
             info["calibration"] = _summary(server, sensor, session.calibration)
             return info

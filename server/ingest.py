@@ -11,7 +11,13 @@ queued in the WebSocket layer, TCP then slows its sender down to the budget, so 
 server no more than the budget (dropping after the read would still pay for every read).
 
 A malformed frame is answered on the same socket with ``{"type": "error", "message": ...}`` naming
-what was wrong, counted, and the connection goes on. Messages larger than
+what was wrong, counted, and the connection goes on. So is a timestamp outside
+``[0, max_timestamp_s]`` (Unix time or a device clock: negative or 1e300 is neither). Frames that
+are wrong but usable are repaired and counted (``movin_frames_repaired_total``), with at most one
+``{"type": "warning", ...}`` every ``WARN_EVERY_S``: a timestamp not after the sensor's previous
+one (a clock stepped back) is moved just after it, by the time that passed at the server; points
+with a coordinate beyond ``max_coordinate_m`` are dropped (no LiDAR sees that far: a float32 of
+3e38 is a glitch, and it would wreck the segmenter's grid). Messages larger than
 ``Settings.max_message_bytes`` never reach this code: the WebSocket layer refuses them unread and
 closes with 1009 (message too big).
 
@@ -27,6 +33,7 @@ import json
 import time
 from typing import Any
 
+import numpy as np
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
@@ -36,6 +43,30 @@ from server.protocol import ProtocolError, decode_lidar_frame, decode_lidar_json
 CLOSE_SUPERSEDED = 4409  # another connection took over this sensor
 CLOSE_TRY_AGAIN = 1013
 THREAD_DECODE_BYTES = 32 * 1024  # JSON frames above this are decoded off the event loop
+MIN_STEP_S = 1e-3  # a repaired timestamp is at least this much after the previous one
+WARN_EVERY_S = 5.0  # at most one repair warning per connection this often
+
+
+def check_frame(timestamp: float, s_points: np.ndarray, *, previous: float | None, elapsed_s: float | None,
+                max_timestamp_s: float, max_coordinate_m: float) -> tuple[float, np.ndarray, list[str]]:
+    """A decoded frame's timestamp and (N, 3) points, checked against the documented bounds.
+
+    Returns (timestamp, points, repairs): ``repairs`` names what was changed ("timestamp", "points").
+    ``previous``: the sensor's last timestamp, ``elapsed_s`` the server's time since it came.
+    Raises ``ProtocolError`` for a timestamp outside [0, max_timestamp_s].
+    """
+    if not 0.0 <= timestamp <= max_timestamp_s:
+        raise ProtocolError(f"timestamp {timestamp:g} s is outside 0..{max_timestamp_s:g} s (Unix time or a "
+                            "device clock in seconds)")
+    repairs = []
+    if previous is not None and timestamp <= previous:
+        timestamp = previous + max(MIN_STEP_S, elapsed_s or 0.0)
+        repairs.append("timestamp")
+    inside = (np.abs(s_points) <= max_coordinate_m).all(axis=1)  # (N,)
+    if not inside.all():
+        s_points = s_points[inside]
+        repairs.append("points")
+    return timestamp, s_points, repairs
 
 
 class TokenBucket:
@@ -93,6 +124,7 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str, *, profile:
     bucket = TokenBucket(settings.max_ingest_hz, settings.ingest_burst)
     json_budget = TokenBucket(settings.json_bytes_per_s, max(settings.json_bytes_per_s, settings.max_json_bytes))
     rate_dropped, last_rate_error = 0, 0.0
+    repaired, last_warning = 0, -WARN_EVERY_S
     index = -1  # messages on this connection, for error reports
     try:
         while True:
@@ -119,12 +151,25 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str, *, profile:
                 received = time.perf_counter()  # it waited for the budget, not for the pipeline
             try:
                 frame = await _decode(message, settings.max_points, settings.max_json_bytes)
+                elapsed = None if session.last_received is None else received - session.last_received
+                timestamp, s_points, repairs = check_frame(
+                    frame.timestamp, frame.points, previous=session.last_timestamp, elapsed_s=elapsed,
+                    max_timestamp_s=settings.max_timestamp_s, max_coordinate_m=settings.max_coordinate_m)
             except ProtocolError as e:
                 session.frames_rejected += 1
                 server.metrics.inc("movin_frames_dropped_total", labels(sensor=sensor, reason="invalid"))
                 await send_error(websocket, str(e), frame=index)
                 continue
-            session.submit(frame.timestamp, frame.points, received)
+            if repairs:
+                repaired += 1
+                session.frames_repaired += 1
+                for reason in repairs:
+                    server.metrics.inc("movin_frames_repaired_total", labels(sensor=sensor, reason=reason))
+                if received - last_warning >= WARN_EVERY_S:
+                    last_warning = received
+                    await send_warning(websocket, _repair_message(repairs, frame, timestamp, settings, repaired),
+                                       frame=index)
+            session.submit(timestamp, s_points, received)
     except WebSocketDisconnect:
         pass
     finally:
@@ -132,6 +177,21 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str, *, profile:
         if session.ingest_owner is owner:
             session.ingest_owner = None
             session.source = None
+            session.ingest_left_at = time.time()
+
+
+def _repair_message(repairs: list[str], frame: Any, timestamp: float, settings: Any, total: int) -> str:
+    parts = []
+    if "timestamp" in repairs:
+        parts.append(f"timestamp {frame.timestamp:.6f} s is not after the previous frame's: used {timestamp:.6f}")
+    if "points" in repairs:
+        parts.append(f"points beyond +-{settings.max_coordinate_m:g} m dropped")
+    return "; ".join(parts) + f" ({total} frames repaired on this connection)"
+
+
+async def send_warning(websocket: WebSocket, message: str, **extra: Any) -> None:
+    if websocket.application_state == WebSocketState.CONNECTED:
+        await websocket.send_text(json.dumps({"type": "warning", "message": message, **extra}))
 
 
 async def _pay_json(message: Any, budget: TokenBucket, max_json_bytes: int) -> bool:

@@ -9,12 +9,22 @@ Three layers, from the socket up (each one documented in docs/server.md, "Limits
   (sensors, pose clients) go on. A request whose headers and body have not all arrived within
   ``request_timeout_s`` of its first byte (or of the connection, for one that sends nothing) is
   answered ``408`` and closed: half-sent requests no longer hold a file descriptor forever.
-- ``RequestGuard``: ASGI middleware in front of the routes. With a token set, every request that
-  is not a read (``GET``/``HEAD``/``OPTIONS``) must carry it, and it is checked on the headers,
-  before the body is read: a missing or wrong token gets 401 and the connection is closed with the
-  body unread. The body is then counted as it arrives against the route's limit (``BodyLimit``):
-  a ``Content-Length`` over it gets 413 at once, a chunked body 413 as soon as it passes it; the
-  route sees the body only when it is complete and within the limit.
+- ``RequestGuard``: ASGI middleware in front of the routes. A browser page on another origin
+  (``Origin`` neither this server's own nor in ``allowed_origins``) may not open a WebSocket
+  (accepted, then closed with ``CLOSE_ORIGIN`` 4403 and the reason) nor send a write (403);
+  requests without an ``Origin`` (sensors, Unity, scripts) are not affected. With a token set,
+  every request that is not a read (``GET``/``HEAD``/``OPTIONS``) must carry it, and it is checked
+  on the headers, before the body is read: a missing or wrong token gets 401 and the connection is
+  closed with the body unread. The body is then counted as it arrives against the route's limit
+  (``BodyLimit``): a ``Content-Length`` over it gets 413 at once, a chunked body 413 as soon as it
+  passes it; the route sees the body only when it is complete and within the limit. After a 413
+  the rest of the body is read and dropped (at most ``LINGER_BYTES`` for ``LINGER_S``) before the
+  connection closes: closing a socket with unread data resets it, and a client still sending would
+  lose the answer.
+- ``guarded_ws_protocol()``: uvicorn's sans-I/O WebSocket protocol, except that a connection it
+  fails (a message over ``max_message_bytes``: 1009, also when it comes in fragments) keeps being
+  read and dropped until the client closes, for ``LINGER_S`` at most, so the close frame reaches a
+  client that is still sending instead of a reset.
 - ``send_within(websocket, payload, timeout)``: the one slow-client rule of every stream
   (``/ws/pose``, ``/ws/points``): a message that the socket has not taken within
   ``client_timeout_s`` raises ``ClientStalled`` and the stream closes the client. With the
@@ -30,6 +40,7 @@ import asyncio
 import json
 import logging
 import re
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -42,6 +53,43 @@ log = logging.getLogger(__name__)
 
 READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 WS_POLICY_VIOLATION = 1008
+CLOSE_ORIGIN = 4403  # a WebSocket from a browser page on another origin
+LINGER_S = 2.0  # after refusing a body (or failing a WebSocket), how long the rest is read and dropped
+LINGER_BYTES = 8 * 1024 * 1024
+_ORIGIN_LOG_EVERY_S = 10.0  # one log line per refused origin per this many seconds
+
+
+# --- browser origins -----------------------------------------------------------------------------------
+
+
+def _host_port(host: str, default_port: int) -> tuple[str, int] | None:
+    """``"name:port"``, ``"[v6]:port"`` or ``"name"`` -> (lower-case name, port); None if malformed."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        name, _, rest = host[1:].partition("]")
+        port = rest[1:] if rest.startswith(":") else ""
+    else:
+        name, _, port = host.partition(":")
+    if not name or (port and not port.isdigit()):
+        return None
+    return name, int(port) if port else default_port
+
+
+def same_origin(origin: str, host: str | None, scheme: str) -> bool:
+    """True when ``origin`` (a browser's ``Origin`` header) names the server the request reached:
+    its scheme matches the request's and its host and port are the ``Host`` header's."""
+    scheme_of = {"http": "http", "ws": "http", "https": "https", "wss": "https"}
+    o_scheme, sep, o_host = origin.strip().lower().partition("://")
+    if not sep or host is None or scheme_of.get(o_scheme) != scheme_of.get(scheme, scheme):
+        return False
+    default = 443 if o_scheme == "https" else 80
+    mine, theirs = _host_port(host, default), _host_port(o_host.rstrip("/"), default)
+    return mine is not None and mine == theirs
+
+
+def parse_origins(text: str | None) -> frozenset[str]:
+    """``allowed_origins`` (comma-separated ``scheme://host[:port]``, or ``*``) -> normalised set."""
+    return frozenset(o.strip().lower().rstrip("/") for o in (text or "").split(",") if o.strip())
 
 
 # --- per-route body limits, authentication before the body ------------------------------------------
@@ -62,14 +110,53 @@ def body_limits(settings: Any) -> tuple[BodyLimit, ...]:
 
 
 class RequestGuard:
-    """ASGI middleware: token check on the headers, then the body counted against its route's limit."""
+    """ASGI middleware: the origin and the token checked on the headers, then the body counted
+    against its route's limit."""
 
     def __init__(self, app: Any, *, token: str | None, max_body_bytes: int,
-                 limits: Sequence[BodyLimit] = ()) -> None:
+                 limits: Sequence[BodyLimit] = (), allowed_origins: str | None = None,
+                 metrics: Any = None) -> None:
         self.app = app
         self.token = token
         self.max_body_bytes = int(max_body_bytes)
         self._limits = [(b.method.upper(), re.compile(b.path), int(b.max_bytes)) for b in limits]
+        self.allowed_origins = parse_origins(allowed_origins)
+        self.metrics = metrics
+        self._logged: dict[str, float] = {}  # origin -> when it was last logged
+
+    def origin_ok(self, scope: dict, headers: Headers) -> bool:
+        origin = headers.get("origin")
+        if origin is None or "*" in self.allowed_origins:
+            return True
+        if origin.strip().lower().rstrip("/") in self.allowed_origins:
+            return True
+        return same_origin(origin, headers.get("host"), scope.get("scheme", "http"))
+
+    def _refused_origin(self, kind: str, scope: dict, origin: str) -> str:
+        """Count and log (once per origin per ``_ORIGIN_LOG_EVERY_S``) a refusal; returns its reason."""
+        if self.metrics is not None:
+            from server.metrics import labels
+
+            self.metrics.inc("movin_origin_refused_total", labels(kind=kind))
+        now = time.monotonic()
+        key = origin[:200]
+        if now - self._logged.get(key, -1e9) >= _ORIGIN_LOG_EVERY_S:
+            if len(self._logged) > 1000:
+                self._logged.clear()
+            self._logged[key] = now
+            log.warning("refused a %s to %s from a page on origin %r: not this server's origin and not in "
+                        "allowed_origins", kind, scope.get("path", "?"), key)
+        return f"origin {origin[:80]} not allowed"
+
+    async def _refuse_websocket(self, scope: dict, receive: Any, send: Any, origin: str) -> None:
+        reason = self._refused_origin("websocket", scope, origin)
+        message = await receive()
+        if message["type"] != "websocket.connect":
+            return
+        # Accepted, then closed: the page sees the code and the reason (a refused handshake would
+        # show it only a bare 1006), and nothing else happens on the socket.
+        await send({"type": "websocket.accept"})
+        await send({"type": "websocket.close", "code": CLOSE_ORIGIN, "reason": reason[:120]})
 
     def limit_for(self, method: str, path: str) -> int:
         for m, pattern, max_bytes in self._limits:
@@ -78,11 +165,21 @@ class RequestGuard:
         return self.max_body_bytes
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] == "websocket":
+            headers = Headers(scope=scope)
+            if not self.origin_ok(scope, headers):
+                await self._refuse_websocket(scope, receive, send, headers["origin"])
+                return
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         headers = Headers(scope=scope)
         method = scope["method"].upper()
+        if method not in READ_METHODS and not self.origin_ok(scope, headers):
+            reason = self._refused_origin("write", scope, headers["origin"])
+            await _respond(send, 403, f"{reason} to write to this server (its own origin and allowed_origins "
+                                      "may)", close=True)
+            return
         if method not in READ_METHODS and not token_ok(
                 self.token, presented_token(headers, QueryParams(scope.get("query_string", b"")))):
             await _respond(send, 401, "Unauthorized", close=True, extra=[(b"www-authenticate", b"Bearer")])
@@ -94,7 +191,10 @@ class RequestGuard:
                 await _respond(send, 400, f"invalid Content-Length header {declared[:40]!r}", close=True)
                 return
             if int(declared) > limit:
-                await _respond(send, 413, _too_large(method, scope["path"], limit), close=True)
+                # A client waiting for "100 Continue" has sent nothing: nothing to drain.
+                waits = "100-continue" in headers.get("expect", "").lower()
+                await _respond(send, 413, _too_large(method, scope["path"], limit), close=True,
+                               drain=None if waits else receive)
                 return
         chunks: list[bytes] = []
         size = 0
@@ -105,7 +205,9 @@ class RequestGuard:
             body = message.get("body", b"")
             size += len(body)
             if size > limit:
-                await _respond(send, 413, _too_large(method, scope["path"], limit), close=True)
+                more = message.get("more_body", False)
+                await _respond(send, 413, _too_large(method, scope["path"], limit), close=True,
+                               drain=receive if more else None)
                 return
             chunks.append(body)
             if not message.get("more_body", False):
@@ -128,13 +230,35 @@ def _too_large(method: str, path: str, limit: int) -> str:
 
 
 async def _respond(send: Any, status: int, detail: str, *, close: bool,
-                   extra: Sequence[tuple[bytes, bytes]] = ()) -> None:
+                   extra: Sequence[tuple[bytes, bytes]] = (), drain: Any = None) -> None:
+    """Answer ``status`` with ``{"detail": ...}``. ``drain``: the request's ``receive``, when the
+    client may still be sending its body: the whole answer is written, then the rest of the body is
+    read and dropped (``LINGER_BYTES``, ``LINGER_S`` at most) before the response ends and the
+    server closes the connection, so the close does not reset the connection under the answer."""
     body = json.dumps({"detail": detail}).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), *extra]
     if close:  # the body was not read: do not let the client go on sending it on this connection
         headers.append((b"connection", b"close"))
     await send({"type": "http.response.start", "status": status, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
+    await send({"type": "http.response.body", "body": body, "more_body": drain is not None})
+    if drain is None:
+        return
+    try:
+        await asyncio.wait_for(_discard_body(drain), LINGER_S)
+    except asyncio.TimeoutError:
+        pass
+    await send({"type": "http.response.body", "body": b""})
+
+
+async def _discard_body(receive: Any) -> None:
+    dropped = 0
+    while dropped < LINGER_BYTES:
+        message = await receive()
+        if message["type"] != "http.request":
+            return
+        dropped += len(message.get("body", b""))
+        if not message.get("more_body", False):
+            return
 
 
 # --- connections: a cap and a deadline for incomplete requests ----------------------------------------
@@ -222,6 +346,57 @@ def guarded_http_protocol(max_connections: int, request_timeout_s: float) -> Any
             self.transport.close()
 
     return GuardedHttpToolsProtocol
+
+
+# --- WebSocket connections failed by the protocol layer ------------------------------------------------
+
+
+def guarded_ws_protocol() -> Any:
+    """uvicorn's sans-I/O WebSocket protocol with a lingering close after a protocol failure (see the
+    module docstring); ``"auto"`` when that implementation is missing."""
+    try:
+        from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+    except ImportError:  # pragma: no cover - uvicorn older than the sans-I/O protocol
+        return "auto"
+
+    class LingeringWebSocketProtocol(WebSocketsSansIOProtocol):
+        _lingering = False
+        _linger: asyncio.TimerHandle | None = None
+
+        def handle_parser_exception(self) -> None:
+            # The parent writes the close frame (1009 for a message too big) and closes the socket at
+            # once; with the client's data still unread that close is a reset, and the close frame
+            # never leaves. Here: the frame, then end of our side, then read and drop until the
+            # client closes (or LINGER_S).
+            assert self.conn.close_sent is not None
+            self.queue.put_nowait({"type": "websocket.disconnect", "code": self.conn.close_sent.code,
+                                   "reason": self.conn.close_sent.reason})
+            self.transport.write(b"".join(self.conn.data_to_send()))
+            self.close_sent = True
+            self._lingering = True
+            if self.transport.can_write_eof():
+                self.transport.write_eof()
+            self.read_paused = False
+            self.transport.resume_reading()
+            self._linger = self.loop.call_later(LINGER_S, self.transport.close)
+
+        def data_received(self, data: bytes) -> None:
+            if self._lingering:
+                return  # the rest of a refused message: dropped unparsed
+            super().data_received(data)
+
+        def eof_received(self) -> bool | None:
+            if self._lingering:
+                self.transport.close()
+            return None
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self._linger is not None:
+                self._linger.cancel()
+                self._linger = None
+            super().connection_lost(exc)
+
+    return LingeringWebSocketProtocol
 
 
 # --- stream clients that do not read ---------------------------------------------------------------

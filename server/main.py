@@ -1,5 +1,10 @@
 """``movin serve`` and ``movin demo``: settings, the app, uvicorn.
 
+SIGINT (Ctrl-C) and SIGTERM stop the server gracefully, connections open or not: WebSocket clients
+get close 1012 (going away), running recordings are finished, and the process exits 0 with one log
+line and no traceback; after ``SHUTDOWN_GRACE_S`` the connections still open are dropped. A second
+Ctrl-C stops at once.
+
 ``ServerThread`` runs the same app on a background thread (port 0 picks a free port); the tests
 and ``scripts/bench_server.py`` use it to talk to a real uvicorn over loopback.
 """
@@ -7,12 +12,14 @@ and ``scripts/bench_server.py`` use it to talk to a real uvicorn over loopback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
 import sys
 import threading
 import time
 import webbrowser
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +30,7 @@ from server.settings import Settings, resolve
 log = logging.getLogger("movin")
 
 DEMO_SENSOR = "demo"
+SHUTDOWN_GRACE_S = 5  # how long open connections may take to close at shutdown
 
 
 def _common_args(parser: argparse.ArgumentParser) -> None:
@@ -81,7 +89,7 @@ def _setup(settings: Settings) -> None:
 
 
 def uvicorn_config(app: Any, settings: Settings, **overrides: Any) -> uvicorn.Config:
-    from server.limits import guarded_http_protocol
+    from server.limits import guarded_http_protocol, guarded_ws_protocol
 
     options: dict[str, Any] = dict(
         host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
@@ -90,6 +98,8 @@ def uvicorn_config(app: Any, settings: Settings, **overrides: Any) -> uvicorn.Co
         # WebSocket client that stops reading; at most 4 whole messages wait per connection.
         http=guarded_http_protocol(settings.max_connections, settings.request_timeout_s),
         ws_ping_interval=settings.client_timeout_s, ws_ping_timeout=settings.client_timeout_s, ws_max_queue=4,
+        # A message over ws_max_size closes with 1009 that reaches the client (server.limits).
+        ws=guarded_ws_protocol(), timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
     )
     options.update(overrides)
     return uvicorn.Config(app, **options)
@@ -102,6 +112,23 @@ class _Server(uvicorn.Server):
         super().__init__(config)
         self._on_ready = on_ready
         self.bound: tuple[str, int] | None = None
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        """uvicorn's, without raising the signal again once the server has shut down (which, for
+        SIGINT, ended every clean shutdown in a KeyboardInterrupt traceback)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        handled = (signal.SIGINT, signal.SIGTERM)
+        original = {sig: signal.signal(sig, self.handle_exit) for sig in handled}
+        try:
+            yield
+        finally:
+            for sig, handler in original.items():
+                signal.signal(sig, handler)
+        if self._captured_signals:
+            log.info("stopped by %s", signal.Signals(self._captured_signals[0]).name)
 
     async def startup(self, sockets=None) -> None:
         await super().startup(sockets)
@@ -144,7 +171,10 @@ def _run(settings: Settings, *, auto_calibrate: str, open_browser: bool, banner:
             threading.Thread(target=webbrowser.open, args=(url,), daemon=True).start()
 
     server = _Server(uvicorn_config(app, settings), on_ready=ready)
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:  # a Ctrl-C that arrived before uvicorn's handlers were installed
+        return 130
     return 0 if server.started else 1
 
 

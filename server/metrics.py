@@ -37,6 +37,15 @@ METRICS = {
         MetricInfo("movin_client_frames_sent_total", "counter", "Pose messages sent to WebSocket clients."),
         MetricInfo("movin_client_frames_dropped_total", "counter",
                    "Pose messages dropped for WebSocket clients that read too slowly."),
+        MetricInfo("movin_frames_repaired_total", "counter",
+                   "Ingest frames changed before the pipeline: reason=timestamp (not after the sensor's "
+                   "previous one: moved just after it), points (coordinates beyond max_coordinate_m: dropped)."),
+        MetricInfo("movin_recording_failures_total", "counter",
+                   "Recordings that failed while writing (disk full, I/O error), per sensor."),
+        MetricInfo("movin_origin_refused_total", "counter",
+                   "Browser requests refused for their Origin: kind=websocket|write."),
+        MetricInfo("movin_sessions_evicted_total", "counter",
+                   "Sessions of departed sensors closed after session_idle_s without frames."),
         MetricInfo("movin_clients_stalled_total", "counter",
                    "Stream clients (kind=pose|points) closed because a message waited client_timeout_s."),
         MetricInfo("movin_stage_latency_seconds", "histogram",
@@ -46,6 +55,7 @@ METRICS = {
         MetricInfo("movin_session_state", "gauge", "1 for the session's current state."),
         MetricInfo("movin_session_queue_depth", "gauge", "Frames waiting for the pipeline."),
         MetricInfo("movin_uptime_seconds", "gauge", "Seconds since the server started."),
+        MetricInfo("movin_data_free_bytes", "gauge", "Free bytes on the data directory's filesystem."),
     )
 }
 

@@ -24,6 +24,11 @@ and closes the current chunk and flushes the file at least every ``flush_interva
 A process killed mid-recording leaves a file whose complete chunks hold every frame up to the last
 flush; ``read_recording`` reads such a file (it stops at the torn tail and says so), and
 ``repair_recording`` rewrites it with a proper summary so any MCAP tool opens it.
+
+A write that fails (disk full, I/O error) is a state, not a crash: the writer stops at once, the
+recorder's ``state`` becomes ``failed`` with the ``error``, the file is cut back to its last good
+flush (or removed when no frame reached the disk, so no empty file is left) and ``on_failure`` is
+called. A recorder that cannot even write its header raises the ``OSError`` and leaves no file.
 """
 
 from __future__ import annotations
@@ -36,10 +41,11 @@ import math
 import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -205,6 +211,16 @@ def _sensor_profile(calibration: Any) -> str | None:
     return str(name) if name else None
 
 
+class RecordingState(str, Enum):
+    RECORDING = "recording"
+    COMPLETE = "complete"  # stopped, the file finished
+    FAILED = "failed"  # a write failed: the file keeps what was flushed before it
+
+
+def _open_exclusive(path: Path) -> IO[bytes]:
+    return open(path, "xb")  # never overwrite an existing recording
+
+
 class Recorder:
     """A hub subscriber that writes one sensor's frames and poses to an MCAP file as they come.
 
@@ -214,9 +230,13 @@ class Recorder:
 
     def __init__(self, path: str | os.PathLike[str], sensor: str, *, skeleton: dict[str, Any] | None = None,
                  calibration: Any = None, flush_interval: float = 0.5, max_queue: int = 200,
-                 extra: dict[str, str] | None = None) -> None:
+                 extra: dict[str, str] | None = None,
+                 on_failure: Callable[[Recorder], None] | None = None,
+                 open_file: Callable[[Path], IO[bytes]] = _open_exclusive) -> None:
         """``calibration``: the one in force when the take starts, for the metadata only (its sensor
-        profile); each frame's own comes with the frame (``FrameResult.calibration``)."""
+        profile); each frame's own comes with the frame (``FrameResult.calibration``).
+        ``on_failure(recorder)`` runs on the writer thread when a write fails; ``open_file`` creates
+        the file (tests give one that fails like a full disk)."""
         if not flush_interval > 0:
             raise ValueError(f"Recorder: flush_interval must be > 0 s, got {flush_interval!r}")
         self.path = Path(path)
@@ -224,12 +244,28 @@ class Recorder:
         self.flush_interval = float(flush_interval)
         self.stats = RecorderStats()
         self.started = time.time()
+        self.state = RecordingState.RECORDING
+        self.failed_at: float | None = None  # time.time() of the failed write
+        self.removed = False  # True: the failure left no frame on disk and the file was removed
+        self._on_failure = on_failure
         self._queue: DropQueue[FrameResult] = DropQueue(max_queue, on_drop=self._dropped)
         self._error: BaseException | None = None
         self._last_T: np.ndarray | None = None
         self._last_calibration: Any = _UNSET
+        self._good_size = 0  # bytes of the file up to its last successful flush
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "xb")  # never overwrite an existing recording
+        self._file = open_file(self.path)
+        try:
+            self._start_file(skeleton, calibration, extra)
+        except BaseException:
+            self._close_quietly()
+            self.path.unlink(missing_ok=True)  # no header on disk: nothing worth keeping
+            raise
+        self._thread = threading.Thread(target=self._run, name=f"recorder-{sensor}", daemon=True)
+        self._thread.start()
+
+    def _start_file(self, skeleton: dict[str, Any] | None, calibration: Any, extra: dict[str, str] | None) -> None:
+        sensor = self.sensor
         self._writer = Writer(self._file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="movin")
         meta = {
@@ -251,8 +287,7 @@ class Recorder:
             "calibration": self._channel(CALIBRATION_TOPIC.format(sensor=sensor), CALIBRATION_SCHEMA),
         }
         self._writer.flush()
-        self._thread = threading.Thread(target=self._run, name=f"recorder-{sensor}", daemon=True)
-        self._thread.start()
+        self._good_size = self._file.tell()
 
     def _channel(self, topic: str, schema: dict[str, Any]) -> int:
         sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
@@ -271,6 +306,7 @@ class Recorder:
         return self._error
 
     def stop(self, timeout: float = 10.0) -> RecorderStats:
+        """Drain, finish the file and return the stats (after a failure: at once, nothing more is written)."""
         self._queue.close()
         self._thread.join(timeout)
         if self._thread.is_alive():
@@ -290,23 +326,50 @@ class Recorder:
                 if time.monotonic() >= next_flush:
                     if dirty:
                         self._writer.flush()
+                        self._good_size = self._file.tell()
                         self.stats.flushes += 1
                         dirty = False
                     next_flush = time.monotonic() + self.flush_interval
                 if stopping:
                     break
+            self._writer.finish()
+            self._file.close()
         except BaseException as e:  # noqa: BLE001 - disk full, etc.: keep what is on disk, say why
-            self._error = e
-            log.exception("recorder %s: writing failed; the file keeps what was flushed", self.path)
-            self._queue.close()
-            try:
-                self._file.close()
-            except OSError:
-                pass
+            self._fail(e)
             return
-        self._writer.finish()
-        self._file.close()
+        self.state = RecordingState.COMPLETE
         self.stats.bytes = self.path.stat().st_size
+
+    def _fail(self, error: BaseException) -> None:
+        self._error = error
+        self.failed_at = time.time()
+        self.state = RecordingState.FAILED  # first, so that readers see it before the clean-up
+        self._queue.close()
+        self._close_quietly()
+        kept = self.stats.flushes > 0  # a frame reached the disk: the file is worth keeping
+        try:
+            if kept:
+                os.truncate(self.path, self._good_size)  # drop the torn chunk; shrinking needs no space
+            else:
+                self.path.unlink(missing_ok=True)
+                self.removed = True
+        except OSError:
+            pass
+        self.stats.bytes = self._good_size if kept else 0
+        log.error("recording %s failed while writing: %s; %s", self.path.name, describe_error(error),
+                  f"the file keeps the {self.stats.flushes} flushes before it" if kept else
+                  "no frame had reached the disk, the file is removed")
+        if self._on_failure is not None:
+            try:
+                self._on_failure(self)
+            except Exception:  # noqa: BLE001 - the failure is recorded; a broken callback must not hide it
+                log.exception("recorder %s: on_failure callback failed", self.path)
+
+    def _close_quietly(self) -> None:
+        try:
+            self._file.close()
+        except OSError:  # the buffered tail could not be written either (the disk is still full)
+            pass
 
     def _write(self, r: FrameResult) -> None:
         t = float(r.timestamp)
@@ -345,6 +408,13 @@ class Recorder:
         data = json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
         self._writer.add_message(self._channels[channel], log_time=ns, data=data, publish_time=ns,
                                  sequence=int(seq) & 0xFFFFFFFF)
+
+
+def describe_error(error: BaseException) -> str:
+    """``[Errno 28] No space left on device`` without the path (the caller names the file)."""
+    if isinstance(error, OSError) and error.strerror:
+        return f"[Errno {error.errno}] {error.strerror}" if error.errno is not None else error.strerror
+    return f"{type(error).__name__}: {error}"
 
 
 # --- reading -------------------------------------------------------------------------------------

@@ -124,6 +124,7 @@ class CaptureJob:
     finished: float | None = None
     last_frame: float = field(default_factory=time.monotonic)
     done: threading.Event = field(default_factory=threading.Event)
+    no_space: bool = False  # failed because the calibration could not be saved: the data disk is full
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -162,9 +163,14 @@ class Session:
         self.ingest_owner: object | None = None
         self.frames_in = 0
         self.frames_rejected = 0  # refused at ingest: malformed or over the rate limit
+        self.frames_repaired = 0  # changed at ingest: a timestamp moved forward, points beyond range dropped
         self.frames_processed = 0
         self.poses = 0
+        self.created_at = time.time()
         self.last_frame_at: float | None = None
+        self.ingest_left_at: float | None = None  # when the last driver disconnected
+        self.last_timestamp: float | None = None  # the sensor's timestamp of the last frame submitted
+        self.last_received: float | None = None  # and its time.perf_counter() at the server
         self._rate_window: deque[float] = deque(maxlen=40)
         if calibration is not None:
             self.tracker.set_calibration(calibration)
@@ -208,10 +214,15 @@ class Session:
             self._seq += 1
             self.frames_in += 1
             self.last_frame_at = time.time()
+            self.last_timestamp, self.last_received = timestamp, received
             self._rate_window.append(received)
         self._queue.put(IngestFrame(seq, timestamp, s_points, received))
         self.metrics.inc("movin_frames_in_total", self._lab)
         return seq
+
+    def active_at(self) -> float:
+        """The last time (``time.time()``) anything happened here: created, a frame, a driver leaving."""
+        return max(t for t in (self.created_at, self.last_frame_at, self.ingest_left_at) if t is not None)
 
     def queue_depth(self) -> int:
         return len(self._queue)
@@ -276,6 +287,12 @@ class Session:
             calibration = self.calibrator.fit(self.sensor, job.captured, base=self.tracker.calibration,
                                               ground=job.ground, background=job.background,
                                               profile=self.profile, **job.params)
+        except OSError as e:  # fitted, not saved (disk full): not applied either
+            job.no_space = e.errno in (28, 122)  # ENOSPC, EDQUOT
+            why = f"[Errno {e.errno}] {e.strerror}" if e.strerror else str(e)
+            log.error("session %s: capture %s: the calibration could not be saved: %s", self.sensor, job.id, why)
+            self._finish_job(job, "failed", f"the calibration could not be saved ({why}); it is not in force")
+            return
         except Exception as e:  # noqa: BLE001 - reported in the job, never kills the session
             log.warning("session %s: capture %s failed: %s", self.sensor, job.id, e)
             self._finish_job(job, "failed", str(e))
@@ -363,6 +380,7 @@ class Session:
             "calibrated": self.tracker.calibration is not None, "source": self.source, "profile": self.profile,
             "frames_in": self.frames_in, "frames_processed": self.frames_processed,
             "frames_dropped": self.frames_dropped, "frames_rejected": self.frames_rejected,
+            "frames_repaired": self.frames_repaired,
             "poses": self.poses, "fps": round(self.fps(), 2),
             "queue_depth": self.queue_depth(), "clients": self.hub.subscribers(self.sensor),
             "last_frame_age_s": None if age is None else round(age, 3),

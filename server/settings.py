@@ -56,6 +56,14 @@ class Settings:
     max_connections: int = 1024  # open TCP connections (HTTP and WebSocket); a new one beyond gets 503
     request_timeout_s: float = 30.0  # a request's headers and body must arrive within this
     client_timeout_s: float = 20.0  # WebSocket ping interval and timeout, and the deadline of one send
+    allowed_origins: str | None = None  # browser origins besides the server's own, comma-separated ("*": any)
+    # Ingest sanity (server.ingest): what a sensor may send.
+    max_timestamp_s: float = 2.0 ** 32  # timestamps must be in [0, this] s (Unix time or a device clock)
+    max_coordinate_m: float = 1000.0  # points with a coordinate beyond +-this are dropped (counted)
+    session_idle_s: float = 300.0  # a session without a driver and without frames this long is closed
+    # Data disk.
+    min_free_bytes: int = 64 * 1024 * 1024  # a recording does not start with less free (507)
+    low_space_bytes: int = 1024 * 1024 * 1024  # /api/health warns below this
     # Queues.
     session_queue: int = 3  # frames waiting for the pipeline; the oldest is dropped beyond
     client_queue: int = 8  # poses waiting for one slow WebSocket client
@@ -82,7 +90,8 @@ class Settings:
                              f"(docs/sensors.md), got {self.source!r}")
         for name in ("max_message_bytes", "max_points", "ingest_burst", "session_queue", "client_queue",
                      "recent_frames", "lost_after", "torch_threads", "max_sensors", "max_json_bytes",
-                     "json_bytes_per_s", "max_body_bytes", "max_calibration_bytes", "max_connections"):
+                     "json_bytes_per_s", "max_body_bytes", "max_calibration_bytes", "max_connections",
+                     "min_free_bytes", "low_space_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings: {name} must be >= 1, got {getattr(self, name)}")
         if not self.capture_timeout_s > 0:
@@ -90,12 +99,20 @@ class Settings:
         for name in ("request_timeout_s", "client_timeout_s"):
             if not 0 < getattr(self, name) <= 3600:
                 raise ValueError(f"Settings: {name} must be in (0, 3600] s, got {getattr(self, name)}")
+        for name in ("max_timestamp_s", "max_coordinate_m", "session_idle_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"Settings: {name} must be > 0, got {getattr(self, name)}")
         if not self.max_ingest_hz > 0:
             raise ValueError(f"Settings: max_ingest_hz must be > 0, got {self.max_ingest_hz}")
         if self.token is not None and not self.token:
             raise ValueError("Settings: token is set but empty (unset MOVIN_TOKEN to disable auth)")
         if self.vmc is not None:
             parse_host_port(self.vmc, default_port=39539)
+        for origin in (self.allowed_origins or "").split(","):
+            origin = origin.strip()
+            if origin and origin != "*" and not re.fullmatch(r"(https?://[^/\s]+|null)/?", origin):
+                raise ValueError(f"Settings: allowed_origins entry {origin!r} is not scheme://host[:port] "
+                                 "(e.g. http://localhost:3000), null or *")
 
     @property
     def calibration_dir(self) -> Path:

@@ -202,14 +202,21 @@ def test_request_guard_reads_no_body_without_the_token_and_stops_at_the_limit():
     status, _, pulled = run(_asgi_call(guard, "POST", "/x", [b"a" * 5] * 1000))
     assert (status, pulled, reached) == (401, 0, [])  # no token: not one body message read
     status, _, pulled = run(_asgi_call(guard, "POST", "/x", [b"a" * 5] * 1000, [("Authorization", "Bearer s3cret")]))
-    assert status == 413 and pulled == 3 and reached == []  # 15 bytes > 10: stopped there
+    # 15 bytes > 10: refused there, unseen by the route; the rest is read and dropped after the
+    # answer (server.limits.LINGER_BYTES), so closing does not reset the connection under it.
+    assert status == 413 and pulled == 1000 and reached == []
     status, _, _ = run(_asgi_call(guard, "PUT", "/big", [b"a" * 5] * 10, [("Authorization", "Bearer s3cret")]))
     assert status == 200 and reached == [b"a" * 50]  # the route got the whole body, once
     status, _, _ = run(_asgi_call(guard, "GET", "/x", [b""]))
     assert status == 200  # reads stay open
+    reached.clear()
     status, _, pulled = run(_asgi_call(guard, "POST", "/x", [b"a"], [("Authorization", "Bearer s3cret"),
                                                                     ("Content-Length", "11")]))
-    assert status == 413 and pulled == 0  # a declared length over the limit: refused unread
+    assert status == 413 and reached == []  # a declared length over the limit: refused, the route never sees it
+    status, _, pulled = run(_asgi_call(guard, "POST", "/x", [b"a"], [("Authorization", "Bearer s3cret"),
+                                                                    ("Content-Length", "11"),
+                                                                    ("Expect", "100-continue")]))
+    assert status == 413 and pulled == 0  # a client waiting for "100 Continue": nothing read, not invited
 
 
 # --- 2. JSON ingest cannot take the interpreter from other sensors ----------------------------------
