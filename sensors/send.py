@@ -11,8 +11,16 @@ FastAPI) and prints a rate line every ``--report`` seconds: frames/s, points/fra
 - The source is read on its own thread into a queue of ``QUEUE_FRAMES`` that drops the oldest:
   when the network or the server is slower than the sensor, frames are dropped and counted,
   never delayed.
-- When the server goes away (restart, network drop), ``send`` reconnects by itself with
-  exponential backoff (``BACKOFF_S`` doubling to ``MAX_BACKOFF_S``); frames meanwhile are dropped.
+- When the server goes away (restart, network drop) or will not keep the connection, ``send``
+  reconnects by itself after a back-off (``Backoff``): ``BACKOFF_S`` doubling to ``MAX_BACKOFF_S``,
+  each wait drawn within +-``JITTER`` of that so that many drivers do not come back in step. It
+  starts again from ``BACKOFF_S`` only after a connection that stayed up ``STABLE_S`` and sent
+  frames, so a server that accepts and then closes at once is not hammered. Frames meanwhile are
+  dropped (the cap is a few seconds: that is what a restart costs a sensor). Each time a
+  connection ends it prints why: the close code and reason the server gave, "message too big"
+  when the server sent more than ``MAX_MESSAGE_BYTES`` at once, or that it dropped without a close
+  frame; reasons are cut to ``REASON_CHARS`` and a reason repeated many times in a row is printed
+  every ``REPEAT_EVERY`` times, with the count.
 - A wrong or missing token (the server's ``MOVIN_TOKEN``; WebSocket close 1008) ends it at once
   with a message saying so, exit status 3; a sensor name the server refuses (fed by the server's
   own source, or taken over by another driver; close 4409) ends it with status 4.
@@ -23,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import signal
 import sys
 import threading
@@ -38,7 +47,16 @@ from sensors.base import SensorFrame, SourceError, SourceStats
 
 QUEUE_FRAMES = 2
 BACKOFF_S = 0.25
-MAX_BACKOFF_S = 8.0
+MAX_BACKOFF_S = 4.0
+JITTER = 0.25  # each wait is drawn in [1 - JITTER, 1 + JITTER] x the nominal one (never over the cap)
+STABLE_S = 5.0  # a connection up this long, with frames sent on it, resets the back-off
+MAX_MESSAGE_BYTES = 2 ** 20  # the largest message taken from the server (its answers are small JSON)
+REASON_CHARS = 100
+REPEAT_EVERY = 10
+CLOSE_NAMES = {1000: "normal closure", 1001: "going away", 1002: "protocol error", 1003: "unsupported data",
+               1006: "dropped without a close frame", 1007: "invalid data", 1008: "policy violation",
+               1009: "message too big", 1011: "internal error", 1012: "service restart", 1013: "try again later",
+               4403: "origin not allowed", 4409: "superseded"}
 CLOSE_POLICY = 1008  # server.auth: missing or wrong token
 CLOSE_SUPERSEDED = 4409  # server.ingest: the sensor is fed by someone else
 EXIT_TOKEN = 3
@@ -96,6 +114,46 @@ class DropOldest:
             return self.closed and not self._items
 
 
+class Backoff:
+    """Waits between connection attempts: ``base * 2**n`` capped at ``cap``, jittered by +-``jitter``."""
+
+    def __init__(self, base: float = BACKOFF_S, cap: float = MAX_BACKOFF_S, jitter: float = JITTER,
+                 rand: Callable[[], float] = random.random) -> None:
+        if not 0 < base <= cap or not 0 <= jitter < 1:
+            raise ValueError(f"Backoff: need 0 < base <= cap and 0 <= jitter < 1, got {base}, {cap}, {jitter}")
+        self.base, self.cap, self.jitter, self._rand = base, cap, jitter, rand
+        self.failures = 0
+
+    def next(self) -> float:
+        """The wait before the next attempt (and one more failure counted)."""
+        nominal = min(self.cap, self.base * 2.0 ** min(self.failures, 30))
+        self.failures += 1
+        return min(self.cap, nominal * (1.0 + self.jitter * (2.0 * self._rand() - 1.0)))
+
+    def reset(self) -> None:
+        self.failures = 0
+
+
+def close_reason(error: Exception) -> str:
+    """Why a connection ended, from a ``websockets`` ConnectionClosed (or another error), bounded."""
+    rcvd, sent = getattr(error, "rcvd", None), getattr(error, "sent", None)
+
+    def say(close) -> str:
+        name = CLOSE_NAMES.get(close.code, "")
+        reason = close.reason[:REASON_CHARS] + ("..." if len(close.reason) > REASON_CHARS else "")
+        return f"{close.code}{f' {name}' if name else ''}{f': {reason}' if reason and reason != name else ''}"
+
+    if rcvd is not None:
+        return f"the server closed it ({say(rcvd)})"
+    if sent is not None and sent.code == 1009:
+        return f"the server sent a message too big (over {MAX_MESSAGE_BYTES} bytes; closed with {say(sent)})"
+    if sent is not None:
+        return f"closed from this side ({say(sent)})"
+    if hasattr(error, "rcvd"):
+        return "the connection dropped without a close frame (1006)"
+    return f"{type(error).__name__}: {str(error)[:REASON_CHARS]}"
+
+
 class Refused(Exception):
     """The server will not take this driver's frames; retrying cannot help."""
 
@@ -125,6 +183,9 @@ class Sender:
         self._connected = False
         self._ever_connected = threading.Event()
         self._window = (clock(), 0, 0)  # (since, sent, points) of the current rate line
+        self.backoff = Backoff()
+        self._last_why: str | None = None
+        self._repeats = 0
 
     # --- the source thread ------------------------------------------------------------------
 
@@ -170,30 +231,27 @@ class Sender:
         reader = threading.Thread(target=self._read, name="send-source", daemon=True)
         reader.start()
         previous_handler = self._stop_on_interrupt()
-        backoff = BACKOFF_S
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
         self.print(f"send: {self.source.name} -> {self.endpoint}")
         try:
             while not self._done():
                 try:
                     ws = connect(self.endpoint, additional_headers=headers, open_timeout=5, close_timeout=2,
-                                 max_size=2 ** 20, compression=None)
+                                 max_size=MAX_MESSAGE_BYTES, compression=None)
                 except InvalidURI as e:
                     raise Refused(f"movin send: bad --to URL: {e}", 2) from None
                 except InvalidStatus as e:
                     status = e.response.status_code
                     if status in (401, 403):
                         raise Refused(self._token_message(), EXIT_TOKEN) from None
-                    self._wait_retry(f"the server answered HTTP {status}", backoff)
-                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                    self._wait_retry(f"the server answered HTTP {status}")
                     continue
                 except (OSError, InvalidHandshake, TimeoutError) as e:
-                    self._wait_retry(f"cannot reach the server ({type(e).__name__}: {e})", backoff)
-                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                    self._wait_retry(f"cannot reach the server ({type(e).__name__}: {str(e)[:REASON_CHARS]})")
                     continue
                 if self.stats.reconnects or self.stats.sent:
                     self.print(f"send: connected again to {self.endpoint}")
-                backoff = BACKOFF_S
+                up_since, sent_before = time.monotonic(), self.stats.sent
                 try:
                     with ws:
                         self._connected = True
@@ -212,13 +270,13 @@ class Sender:
                     if self._done():
                         break
                     self.stats.reconnects += 1
-                    self._wait_retry(f"connection lost (close {code})", backoff)
-                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                    self._ended(up_since, sent_before)
+                    self._wait_retry(f"connection lost: {close_reason(e)}")
                 except OSError as e:  # the network went away under the socket
                     self.queue.clear()
                     self.stats.reconnects += 1
-                    self._wait_retry(f"connection lost ({type(e).__name__}: {e})", backoff)
-                    backoff = min(backoff * 2, MAX_BACKOFF_S)
+                    self._ended(up_since, sent_before)
+                    self._wait_retry(f"connection lost ({type(e).__name__}: {str(e)[:REASON_CHARS]})")
                 finally:
                     self._connected = False
         except Refused as e:
@@ -237,6 +295,11 @@ class Sender:
             self.print(f"movin send: the source stopped: {self._reader_error}")
             return 1
         return 0
+
+    def _ended(self, up_since: float, sent_before: int) -> None:
+        """A connection ended: only one that stayed up ``STABLE_S`` and carried frames resets the back-off."""
+        if time.monotonic() - up_since >= STABLE_S and self.stats.sent > sent_before:
+            self.backoff.reset()
 
     _last_error: str | None = None
 
@@ -290,8 +353,15 @@ class Sender:
             if self.stats.server_errors <= 5 or self.stats.server_errors % 100 == 0:
                 self.print(f"send: the server says: {text}")
 
-    def _wait_retry(self, why: str, delay: float) -> None:
-        self.print(f"send: {why}; retrying in {delay:.2g} s")
+    def _wait_retry(self, why: str) -> None:
+        delay = self.backoff.next()
+        if why == self._last_why:
+            self._repeats += 1
+        else:
+            self._last_why, self._repeats = why, 1
+        if self._repeats <= 3 or self._repeats % REPEAT_EVERY == 0:
+            again = f" ({self._repeats} times in a row)" if self._repeats > 1 else ""
+            self.print(f"send: {why}{again}; retrying in {delay:.2f} s")
         self._stop.wait(delay)
 
     def _token_message(self) -> str:

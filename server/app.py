@@ -414,18 +414,35 @@ def create_app(settings: Settings | None = None, *, estimator_factory: Estimator
 
 
 def _head_routes(app: FastAPI) -> None:
-    """``HEAD`` on every ``GET`` route (uvicorn sends the headers only), kept out of the OpenAPI
-    document: FastAPI routes answer only the methods they declare, so a monitor's ``HEAD
-    /api/health`` would get 405."""
+    """``HEAD`` on every ``GET`` route (uvicorn sends the headers only; a file is not read), kept out
+    of the OpenAPI document: FastAPI routes answer only the methods they declare, so a monitor's
+    ``HEAD /api/health`` got 405."""
+    import warnings
+
     from fastapi.routing import APIRoute
 
-    for route in list(app.router.routes):
-        if isinstance(route, APIRoute) and "GET" in route.methods and "HEAD" not in route.methods:
-            app.router.routes.append(APIRoute(
-                route.path, route.endpoint, methods=["HEAD"], name=f"{route.name}_head", include_in_schema=False,
-                response_model=route.response_model, status_code=route.status_code,
-                response_class=route.response_class, dependencies=route.dependencies,
-                dependency_overrides_provider=route.dependency_overrides_provider))
+    def routes(items: list[Any]):
+        for route in items:
+            if isinstance(route, APIRoute):
+                yield route
+            elif hasattr(route, "original_router"):  # an included router (FastAPI keeps it nested)
+                yield from routes(route.original_router.routes)
+
+    for route in routes(app.router.routes):
+        if "GET" in route.methods:
+            route.methods.add("HEAD")
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            with warnings.catch_warnings():  # HEAD shares the GET's operation id; dropped below
+                warnings.filterwarnings("ignore", message="Duplicate Operation ID")
+                schema = generate()
+            for operations in schema.get("paths", {}).values():
+                operations.pop("head", None)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 async def _evict_idle_sessions(server: Server) -> None:

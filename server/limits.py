@@ -139,13 +139,13 @@ class RequestGuard:
 
             self.metrics.inc("movin_origin_refused_total", labels(kind=kind))
         now = time.monotonic()
-        key = origin[:200]
+        key = f"{kind} {origin[:200]}"
         if now - self._logged.get(key, -1e9) >= _ORIGIN_LOG_EVERY_S:
             if len(self._logged) > 1000:
                 self._logged.clear()
             self._logged[key] = now
             log.warning("refused a %s to %s from a page on origin %r: not this server's origin and not in "
-                        "allowed_origins", kind, scope.get("path", "?"), key)
+                        "allowed_origins", kind, scope.get("path", "?"), origin[:200])
         return f"origin {origin[:80]} not allowed"
 
     async def _refuse_websocket(self, scope: dict, receive: Any, send: Any, origin: str) -> None:

@@ -127,8 +127,8 @@ class _Server(uvicorn.Server):
         finally:
             for sig, handler in original.items():
                 signal.signal(sig, handler)
-        if self._captured_signals:
-            log.info("stopped by %s", signal.Signals(self._captured_signals[0]).name)
+        if self._captured_signals:  # uvicorn's logger: configured by uvicorn, shown at info
+            logging.getLogger("uvicorn.error").info("stopped by %s", signal.Signals(self._captured_signals[0]).name)
 
     async def startup(self, sockets=None) -> None:
         await super().startup(sockets)

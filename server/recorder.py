@@ -368,7 +368,7 @@ class Recorder:
     def _close_quietly(self) -> None:
         try:
             self._file.close()
-        except OSError:  # the buffered tail could not be written either (the disk is still full)
+        except (OSError, ValueError):  # the buffered tail could not be written either (the disk is still full)
             pass
 
     def _write(self, r: FrameResult) -> None:

@@ -341,3 +341,134 @@ def test_a_wrong_token_is_refused_with_a_clear_message(tmp_path):
         assert httpx.get(f"http://127.0.0.1:{port}/api/sensors/{SENSOR}").json()["frames_in"] == 5
     finally:
         server.stop()
+
+
+# ---- back-off and why a connection ended -------------------------------------------------------
+
+
+def test_backoff_doubles_with_jitter_to_its_cap_and_resets():
+    from sensors.send import Backoff
+
+    mid = Backoff(0.25, 4.0, 0.25, rand=lambda: 0.5)  # no jitter at the middle of the draw
+    assert [mid.next() for _ in range(7)] == [0.25, 0.5, 1.0, 2.0, 4.0, 4.0, 4.0]
+    mid.reset()
+    assert mid.next() == 0.25
+    low, high = Backoff(0.25, 4.0, 0.25, rand=lambda: 0.0), Backoff(0.25, 4.0, 0.25, rand=lambda: 0.999999)
+    assert [round(low.next(), 4) for _ in range(6)] == [0.1875, 0.375, 0.75, 1.5, 3.0, 3.0]
+    assert [round(high.next(), 3) for _ in range(6)] == [0.312, 0.625, 1.25, 2.5, 4.0, 4.0]  # never over the cap
+    # The fewest waits 20 s of refusals allow: the worst draw, every time.
+    low.reset()
+    t, n = 0.0, 1
+    while (t := t + low.next()) < 20:
+        n += 1
+    assert n <= 10
+    with pytest.raises(ValueError):
+        Backoff(1.0, 0.5)
+
+
+class _FakeServer:
+    """A websockets server on loopback whose ``handler(ws)`` plays a broken server; counts connections."""
+
+    def __init__(self, handler):
+        from websockets.sync.server import serve
+
+        self.connections = 0
+
+        def handle(ws):
+            self.connections += 1
+            handler(ws)
+
+        self._server = serve(handle, "127.0.0.1", 0, max_size=None)
+        self.port = self._server.socket.getsockname()[1]
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._thread.start()
+
+    def close(self):
+        self._server.shutdown()
+        self._thread.join(5)
+
+
+def _sender(tmp_path, port: int, lines: list[str]) -> Sender:
+    from sensors import open_source
+
+    sender = Sender(open_source(f"replay:{_session_file(tmp_path / 's.npz', n=400)}"), f"ws://127.0.0.1:{port}",
+                    SENSOR, print_fn=lines.append)
+    return sender
+
+
+def test_accept_then_close_backs_off_instead_of_reconnecting_at_once(tmp_path):
+    from sensors.send import Backoff
+
+    lines: list[str] = []
+    server = _FakeServer(lambda ws: ws.close(1011, "boom"))
+    try:
+        sender = _sender(tmp_path, server.port, lines)
+        sender.backoff = Backoff(0.01, 0.08, 0.25, rand=lambda: 0.5)
+
+        def stop_after_six():
+            while server.connections < 6 and not sender._stop.is_set():
+                time.sleep(0.005)
+            sender._stop.set()
+
+        threading.Thread(target=stop_after_six, daemon=True).start()
+        assert sender.run() == 0
+    finally:
+        server.close()
+    waits = [float(m.group(1)) for line in lines if (m := re.search(r"retrying in ([\d.]+) s", line))]
+    assert waits == [0.01, 0.02, 0.04], lines  # the same reason again: printed 3 times, then every 10th
+    assert sender.backoff.failures >= 5  # a handshake alone never reset it
+    ended = [line for line in lines if "connection lost" in line]
+    assert ended[0] == "send: connection lost: the server closed it (1011 internal error: boom); retrying in 0.01 s"
+    assert "(2 times in a row)" in ended[1]
+
+
+def test_a_message_too_big_from_the_server_is_named(tmp_path):
+    from sensors.send import MAX_MESSAGE_BYTES, Backoff
+
+    def too_big(ws):
+        ws.send(b"x" * (2 * MAX_MESSAGE_BYTES))
+        try:
+            ws.recv(timeout=5)
+        except Exception:  # noqa: BLE001 - the client closes with 1009
+            pass
+
+    lines: list[str] = []
+    server = _FakeServer(too_big)
+    try:
+        sender = _sender(tmp_path, server.port, lines)
+        sender.backoff = Backoff(0.01, 0.02, 0.0)
+        threading.Thread(target=lambda: (wait_for_lines(lines, "message too big"), sender._stop.set()),
+                         daemon=True).start()
+        assert sender.run() == 0
+    finally:
+        server.close()
+    line = next(line for line in lines if "message too big" in line)
+    assert line.startswith("send: connection lost: the server sent a message too big (over 1048576 bytes; "
+                           "closed with 1009 message too big"), line
+    assert len(line) < 300
+
+
+def wait_for_lines(lines: list[str], text: str, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not any(text in line for line in lines) and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_only_a_connection_that_stayed_up_and_carried_frames_resets_the_backoff(tmp_path, monkeypatch):
+    from sensors import send
+
+    sender = _sender(tmp_path, 9, [])
+    now = [100.0]
+    monkeypatch.setattr(send.time, "monotonic", lambda: now[0])
+    for _ in range(4):
+        sender.backoff.next()
+    now[0] += send.STABLE_S + 1  # up long enough, but no frame sent on it
+    sender._ended(100.0, sender.stats.sent)
+    assert sender.backoff.failures == 4
+    sender.stats.sent += 3
+    now[0] = 100.0 + send.STABLE_S / 2  # frames sent, but down again within STABLE_S
+    sender._ended(100.0, 0)
+    assert sender.backoff.failures == 4
+    now[0] = 100.0 + send.STABLE_S
+    sender._ended(100.0, 0)
+    assert sender.backoff.failures == 0

@@ -644,6 +644,29 @@ function showDownload(info) {
   $('recInfo').textContent = `${info.poses} poses, ${info.duration_s.toFixed(1)} s · ` +
     `raw frames: ${info.mcap.split('/').pop()}`;
 }
+// A recording whose writes fail (disk full) stops on the server with state "failed" and an error:
+// the panel polls while recording, and shows the failure and the server's low-space warning.
+let shownFailure = null;
+function showFailure(info) {
+  const el = $('recError');
+  if (!info) { el.classList.add('hidden'); el.textContent = ''; return; }
+  el.textContent = info.id === '(not started)' ? `Recording not started: ${info.error}`
+    : `Recording ${info.id} failed: ${info.error}`;
+  el.classList.remove('hidden');
+  if (shownFailure !== info.id) {
+    shownFailure = info.id;
+    log(`recording ${info.id} failed: ${info.error}`, 'error');
+  }
+}
+async function refreshDisk() {
+  try {
+    const health = await api('GET', '/api/health');
+    const el = $('diskWarning');
+    const warning = (health.warnings || []).join(' · ');
+    el.textContent = warning;
+    el.classList.toggle('hidden', !warning);
+  } catch (e) { /* the sensor poll reports an unreachable server */ }
+}
 async function refreshRecordings() {
   try {
     const list = await api('GET', '/api/recordings');
@@ -651,11 +674,15 @@ async function refreshRecordings() {
     const active = mine.find((r) => r.active);
     recording = active ? { id: active.id, startedAt: Date.now() - 1000 * active.duration_s } : null;
     showRecording();
-    showDownload(mine.find((r) => !r.active && r.poses > 0) || null);
+    showDownload(mine.find((r) => !r.active && r.poses > 0 && r.state !== 'failed') || null);
+    const latest = mine[0];
+    showFailure(latest && latest.state === 'failed' ? latest : null);
   } catch (e) {
     if (e.status && e.status !== 404) log(`recordings: ${e.message}`, 'error');
   }
+  refreshDisk();
 }
+setInterval(() => { if (recording || shownFailure) refreshRecordings(); }, 2000);
 $('btnRecord').addEventListener('click', async () => {
   if (!current) return;
   const b = $('btnRecord');
@@ -664,6 +691,7 @@ $('btnRecord').addEventListener('click', async () => {
     if (!recording) {
       const r = await api('POST', `/api/sensors/${encodeURIComponent(current)}/recordings`);
       recording = { id: r.id, startedAt: Date.now() };
+      showFailure(null);
       log(`recording ${r.id} started`, 'ok');
     } else {
       const r = await api('POST', `/api/sensors/${encodeURIComponent(current)}/recordings/stop`);
@@ -674,6 +702,7 @@ $('btnRecord').addEventListener('click', async () => {
   } catch (e) {
     log(`recording: ${e.message}`, 'error');
     await refreshRecordings();
+    if (e.status === 507) showFailure({ id: '(not started)', error: e.message });
   } finally {
     b.disabled = false;
     showRecording();
