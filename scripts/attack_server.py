@@ -15,10 +15,25 @@ starve this process's clients), while the reference is measured:
 4. a request whose headers never end: how long until the server closes it;
 5. ``max_connections`` idle connections: what a new HTTP and a new WebSocket client get, and the
    reference's poses/s meanwhile;
-6. the server log: tracebacks and errors.
+6. the server log: tracebacks and errors;
+
+and the faults of issue 26:
+
+7. a page on another origin against every WebSocket route and a REST write (and the server's own
+   origin); with ``--browser``, the same from a real Chromium page served from another port, and
+   the viewer on the server's own origin;
+8. ``HEAD`` on read routes, a chunked over-limit body sent whole before reading, 8 MiB in fragments;
+9. negative, 1e300 and backwards timestamps and a 3e38 coordinate;
+10. five new sensor names that stream and leave: the server's RSS after each, and after eviction;
+11. ``movin send`` against a server that accepts then closes (20 s), and one restarted after 5 s;
+12. with ``--data-dir`` on a small filesystem and ``--fill-disk``: recording the reference until the
+    disk is full (the state, a new start, the files, a calibration, the reference meanwhile);
+13. SIGTERM at the end, connections open: the exit status.
 
     python scripts/attack_server.py                      # prints a report, writes --out (JSON)
     python scripts/attack_server.py --json-limits off    # the same with JSON limits as before (comparison)
+    mount -t tmpfs -o size=20m tmpfs /tmp/small && \
+    python scripts/attack_server.py --data-dir /tmp/small --fill-disk --browser
 """
 
 from __future__ import annotations
@@ -312,6 +327,333 @@ def headers_never_end(port: int, result: dict) -> None:
     sock.close()
 
 
+# --- issue 26: faults users meet ------------------------------------------------------------------------
+
+
+def _ws_handshake(port: int, path: str, extra: str = "") -> socket.socket:
+    import base64
+
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock = socket.create_connection(("127.0.0.1", port))
+    sock.sendall((f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n").encode())
+    return sock
+
+
+def origins(srv: Server) -> dict:
+    """A page on another origin against every WebSocket route and a REST write; the server's own origin."""
+    from websockets.sync.client import connect as sync_connect
+
+    out = {}
+    for origin in ("http://127.0.0.1:18150", "null", srv.url):
+        if origin == srv.url:
+            r = httpx.get(f"{srv.url}/api/sensors/intruder")
+            out["sensor 'intruder' after the refused ingests"] = r.status_code
+        for path in (f"/ws/pose/{REF}", "/ws/lidar/intruder", f"/ws/points/{REF}"):
+            try:
+                with sync_connect(srv.ws + path, additional_headers={"Origin": origin, **AUTH}, open_timeout=5) as ws:
+                    if "/lidar/" in path:  # ingest answers only errors: a frame, then a ping
+                        ws.send(encode_lidar_frame(time.time(), np.zeros((1, 3), np.float32)))
+                        ws.ping().wait(5)
+                        out[f"WS {path} Origin {origin}"] = "open, a frame taken, ping answered"
+                        continue
+                    first = ws.recv(timeout=5)
+                    out[f"WS {path} Origin {origin}"] = f"open, first message {len(first)} bytes"
+            except Exception as e:  # noqa: BLE001 - the close is the result
+                rcvd = getattr(e, "rcvd", None)
+                out[f"WS {path} Origin {origin}"] = f"closed {rcvd.code} {rcvd.reason!r}" if rcvd else repr(e)[:80]
+        r = httpx.post(f"{srv.url}/api/sensors/{REF}/recordings/stop", headers={"Origin": origin, **AUTH})
+        out[f"POST .../recordings/stop Origin {origin}"] = f"{r.status_code} {r.json().get('detail', '')[:70]}"
+    return out
+
+
+def edges(srv: Server) -> dict:
+    """HEAD, a chunked over-limit body sent whole before reading, 8 MiB in 1 MiB fragments."""
+    from websockets.sync.client import connect as sync_connect
+
+    out = {}
+    for path in ("/api/health", "/api/sensors", "/api/recordings", "/"):
+        r = httpx.head(srv.url + path)
+        out[f"HEAD {path}"] = f"{r.status_code}, body {len(r.content)} bytes"
+    sock = socket.create_connection(("127.0.0.1", srv.port))
+    sock.sendall(f"POST /api/sensors/{REF}/calibration/ground HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                 "Content-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n".encode())
+    try:
+        for _ in range(64):  # 4 MiB against a 64 KiB limit, all sent before reading
+            sock.sendall(b"10000\r\n" + b" " * 65536 + b"\r\n")
+        sock.sendall(b"0\r\n\r\n")
+        sock.settimeout(10)
+        reply = sock.recv(4096)
+        out["chunked 4 MiB body, limit 64 KiB, read after sending"] = reply.split(b"\r\n", 1)[0].decode()
+    except OSError as e:
+        out["chunked 4 MiB body, limit 64 KiB, read after sending"] = f"{type(e).__name__}: {e}"
+    sock.close()
+    for size in (1 << 20, 1 << 16):
+        try:
+            with sync_connect(f"{srv.ws}/ws/lidar/frag", additional_headers=AUTH, max_size=None) as ws:
+                ws.send(iter([b"\0" * size] * ((8 << 20) // size)))
+                ws.recv(timeout=10)
+                out[f"8 MiB in {size} B fragments"] = "no close"
+        except Exception as e:  # noqa: BLE001 - the close is the result
+            rcvd = getattr(e, "rcvd", None)
+            out[f"8 MiB in {size} B fragments"] = f"close {rcvd.code} {rcvd.reason[:60]!r}" if rcvd else repr(e)[:80]
+    return out
+
+
+async def bad_frames(srv: Server) -> dict:
+    """Negative, 1e300 and backwards timestamps; a 3e38 coordinate."""
+    pts = np.random.default_rng(0).uniform(-3, 3, (500, 3)).astype(np.float32) + [5, 0, 0]
+    far = np.concatenate([pts, [[3e38, 0, 0]]]).astype(np.float32)
+    out = {}
+    async with connect(f"{srv.ws}/ws/lidar/clock", max_size=None, additional_headers=AUTH) as ws:
+        for name, t, p in (("timestamp -1", -1.0, pts), ("timestamp 1e300", 1e300, pts),
+                           ("timestamp 1000", 1000.0, pts), ("timestamp 999 (backwards)", 999.0, pts),
+                           ("timestamp 1001, a point at 3e38", 1001.0, far)):
+            await ws.send(encode_lidar_frame(t, p))
+            try:
+                reply = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                out[name] = f"{reply['type']}: {reply['message'][:90]}"
+            except asyncio.TimeoutError:
+                out[name] = "accepted (no reply)"
+        await asyncio.sleep(0.5)
+    info = httpx.get(f"{srv.url}/api/sensors/clock").json()
+    out["sensor counters"] = {k: info[k] for k in ("frames_in", "frames_rejected", "frames_repaired")}
+    metrics = httpx.get(f"{srv.url}/api/metrics").text
+    out["metrics"] = [line for line in metrics.splitlines() if 'sensor="clock"' in line and
+                      ("repaired" in line or "dropped" in line)]
+    return out
+
+
+async def departed(srv: Server, n: int, idle_s: float) -> dict:
+    """Two waves of ``n`` new sensor names, each streaming 20 frames and leaving: the server's RSS
+    after each sensor, and after each wave was evicted (``session_idle_s`` = ``idle_s``)."""
+    empty, _ = sim_frames()
+    out: dict = {"rss_mb_before": round(srv.rss_mb(), 1)}
+    for wave in (1, 2):
+        rss = []
+        for i in range(n):
+            name = f"visitor{wave}-{i}"
+            async with connect(f"{srv.ws}/ws/lidar/{name}", max_size=None, additional_headers=AUTH) as ws:
+                for k in range(20):
+                    await ws.send(encode_lidar_frame(time.time(), empty[k % len(empty)]))
+                    await asyncio.sleep(0.05)
+            rss.append(round(srv.rss_mb(), 1))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < idle_s * 3 + 30:
+            names = [s["sensor"] for s in httpx.get(f"{srv.url}/api/sensors").json()]
+            if not any(name.startswith("visitor") for name in names):
+                break
+            await asyncio.sleep(0.5)
+        await asyncio.sleep(1.0)
+        out[f"wave {wave}"] = {"rss_mb_after_each_new_sensor": rss,
+                               "evicted_s_after_the_last_left": round(time.monotonic() - t0 - 1.0, 1),
+                               "rss_mb_after_eviction": round(srv.rss_mb(), 1)}
+    out["sessions_left"] = [s["sensor"] for s in httpx.get(f"{srv.url}/api/sensors").json()]
+    out["evicted_total"] = _metric(srv, "movin_sessions_evicted_total")
+    return out
+
+
+def _metric(srv: Server, name: str) -> float:
+    text = httpx.get(f"{srv.url}/api/metrics").text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.split("{")[0].split(" ")[0] == name)
+
+
+async def fill_disk(ref: Reference, srv: Server, data_dir: Path) -> dict:
+    """Record the reference until the data disk is full: the state, a new start, the files, a calibration."""
+    out: dict = {}
+    async with httpx.AsyncClient(base_url=srv.url, headers=AUTH, timeout=30) as http:
+        out["health before"] = (await http.get("/api/health")).json()
+        r = await http.post(f"/api/sensors/{REF}/recordings")
+        out["start"] = r.status_code
+        rid = r.json()["id"]
+        t0 = time.monotonic()
+        polls: list[tuple[float, str, int]] = []
+        while time.monotonic() - t0 < 120:
+            info = (await http.get(f"/api/recordings/{rid}")).json()
+            polls.append((time.monotonic() - t0, info["state"], info["frames"]))
+            if info["state"] != "recording":
+                break
+            await asyncio.sleep(0.05)
+        out["recording"] = info
+        out["seconds to failed"] = round(polls[-1][0], 2)
+        out["state polls (every 50 ms): last two"] = polls[-2:]
+        m = await measure(ref, srv, 5.0)
+        out["reference after the disk filled"] = m
+        r = await http.post(f"/api/sensors/{REF}/recordings")
+        out["new start"] = f"{r.status_code} {r.json().get('detail', '')}"
+        r = await http.post(f"/api/sensors/{REF}/calibration/ground", json={"frames": 10})
+        out["ground calibration on the full disk"] = f"{r.status_code} {r.json().get('detail', '')}"
+        cal = await http.get(f"/api/sensors/{REF}/calibration?background=false")
+        out["calibration in force after it"] = cal.json().get("created")
+        out["health after"] = (await http.get("/api/health")).json()
+        metrics = (await http.get("/api/metrics")).text
+        out["movin_recording_failures_total"] = [line for line in metrics.splitlines()
+                                                 if line.startswith("movin_recording_failures_total")]
+    files = sorted((data_dir / "recordings").glob("*"))
+    out["files"] = {p.name: p.stat().st_size for p in files}
+    out["zero-byte files"] = [p.name for p in files if p.stat().st_size == 0]
+    return out
+
+
+# --- movin send against broken servers ------------------------------------------------------------------
+
+
+class FakeServer:
+    """A websockets server on loopback that logs each connection's time; ``close_at_once``: it
+    accepts, then closes with 1011 (the failure the issue measured)."""
+
+    def __init__(self, port: int, close_at_once: bool) -> None:
+        from websockets.sync.server import serve
+
+        self.connected: list[float] = []
+
+        def handle(ws):
+            self.connected.append(time.monotonic())
+            if close_at_once:
+                ws.close(1011, "internal error")
+                return
+            for _ in ws:  # take frames until the client or shutdown closes
+                pass
+
+        self._server = serve(handle, "127.0.0.1", port, max_size=None)
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._server.shutdown()
+        self._thread.join(5)
+
+
+def _movin_send(port: int) -> subprocess.Popen:
+    clip = ROOT / "sim" / "assets" / "dataset-1_walk_normal_001.bvh"
+    return subprocess.Popen([sys.executable, "-m", "server.cli", "send", f"sim:{clip}", "--to",
+                             f"ws://127.0.0.1:{port}", "--sensor", "s", "--report", "60"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    proc.send_signal(subprocess.signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def send_backoff(port: int, seconds: float = 20.0) -> dict:
+    """`movin send` against accept-then-close for ``seconds``, then against a server restarted."""
+    out: dict = {}
+    fake = FakeServer(port, close_at_once=True)
+    proc = _movin_send(port)
+    time.sleep(seconds)
+    fake.close()
+    lines = _stop(proc).splitlines()
+    t = fake.connected
+    out["accept-then-close"] = {
+        "seconds": seconds, "connections": len(t), "gaps_s": [round(b - a, 2) for a, b in zip(t, t[1:])],
+        "lines printed": len(lines), "sample": [line for line in lines if "connection lost" in line][:4]}
+    fake = FakeServer(port, close_at_once=False)
+    proc = _movin_send(port)
+    time.sleep(4.0)
+    fake.close()  # the server goes away ...
+    down_at = time.monotonic()
+    time.sleep(5.0)
+    fake = FakeServer(port, close_at_once=False)  # ... and answers again 5 s later
+    up_at = time.monotonic()
+    while not fake.connected and time.monotonic() - up_at < 30:
+        time.sleep(0.01)
+    resumed = fake.connected[0] - up_at if fake.connected else None
+    time.sleep(1.0)
+    fake.close()
+    lines = _stop(proc).splitlines()
+    out["restart"] = {"down_s": round(up_at - down_at, 2),
+                      "reconnected_s_after_the_server_answered": None if resumed is None else round(resumed, 2),
+                      "lines": [line for line in lines if "lost" in line or "reach" in line or "again" in line][:6]}
+    return out
+
+
+# --- a browser page on another origin (Chromium) --------------------------------------------------------
+
+_EVIL_PAGE = """<!doctype html><meta charset="utf-8"><title>another origin</title><script>
+window.result = {};
+function probe(name, url, send) {
+  return new Promise((done) => {
+    const ws = new WebSocket(url);
+    ws.binaryType = 'arraybuffer';
+    const r = window.result[name] = {opened: false, messages: 0};
+    ws.onopen = () => { r.opened = true; if (send) ws.send(new Uint8Array(send)); };
+    ws.onmessage = () => { r.messages += 1; };
+    ws.onclose = (e) => { r.code = e.code; r.reason = e.reason; done(); };
+    setTimeout(() => { ws.close(); done(); }, 5000);
+  });
+}
+async function run(port) {
+  // A MOVL frame: magic, version 1, flags 0, timestamp, 1 point.
+  const f = new DataView(new ArrayBuffer(32));
+  [77, 79, 86, 76].forEach((c, i) => f.setUint8(i, c));
+  f.setUint16(4, 1, true); f.setFloat64(8, Date.now() / 1000, true); f.setUint32(16, 1, true);
+  f.setFloat32(20, 1.0, true);
+  await Promise.all([probe('pose', `ws://127.0.0.1:${port}/ws/pose/ref`),
+                     probe('lidar', `ws://127.0.0.1:${port}/ws/lidar/browser`, [...new Uint8Array(f.buffer)])]);
+  try {
+    const r = await fetch(`http://127.0.0.1:${port}/api/sensors/ref/recordings`, {method: 'POST', mode: 'no-cors'});
+    window.result.post = r.type;
+  } catch (e) { window.result.post = String(e); }
+  return window.result;
+}
+</script>"""
+
+
+def browser_check(srv: Server, page_port: int) -> dict:
+    """Chromium: a page served from ``page_port`` probes the server; then the server's own viewer."""
+    import http.server
+
+    chromium = "/usr/bin/chromium"
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return {"skipped": "playwright is not installed"}
+    if not os.path.exists(chromium):
+        return {"skipped": f"no {chromium}"}
+    folder = Path(tempfile.mkdtemp(prefix="movin-origin-"))
+    (folder / "index.html").write_text(_EVIL_PAGE)
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, directory=str(folder), **kw)
+
+        def log_message(self, *a):
+            pass
+
+    page_server = http.server.ThreadingHTTPServer(("127.0.0.1", page_port), Quiet)
+    threading.Thread(target=page_server.serve_forever, daemon=True).start()
+    out: dict = {}
+    frames_before = httpx.get(f"{srv.url}/api/sensors").json()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--use-angle=swiftshader",
+                                                                        "--enable-unsafe-swiftshader"])
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{page_port}/index.html")
+            out["page on another origin"] = page.evaluate(f"run({srv.port})")
+            out["sensor 'browser' exists after"] = httpx.get(f"{srv.url}/api/sensors/browser").status_code
+            out["recordings of ref after the POST"] = [r["id"] for r in httpx.get(f"{srv.url}/api/recordings").json()
+                                                       if r.get("active")]
+            viewer = browser.new_page()
+            viewer.goto(f"{srv.url}/?sensor={REF}&token={TOKEN}")
+            viewer.wait_for_function("document.getElementById('figPoses').textContent !== '—'", timeout=20000)
+            time.sleep(3)
+            out["viewer on the server's own origin"] = {
+                "poses/s": viewer.inner_text("#figPoses"), "frames/s": viewer.inner_text("#figFps"),
+                "connection": viewer.inner_text("#connText")}
+            browser.close()
+    finally:
+        page_server.shutdown()
+    out["sensors before"] = [s["sensor"] for s in frames_before]
+    return out
+
+
 # --- main ---------------------------------------------------------------------------------------------------
 
 
@@ -350,8 +692,31 @@ async def run(srv: Server, args) -> dict:
     await asyncio.to_thread(slow_thread.join, 150)
     report["headers_never_end"] = slow
     print("headers never end", slow, flush=True)
+
+    for name, phase in (("origins", lambda: asyncio.to_thread(origins, srv)),
+                        ("edges", lambda: asyncio.to_thread(edges, srv)),
+                        ("bad_frames", lambda: bad_frames(srv)),
+                        ("departed", lambda: departed(srv, args.departed, args.idle_s))):
+        t0 = time.monotonic()
+        task = asyncio.ensure_future(phase())
+        m = await measure(ref, srv, 1.0, None)
+        report[name] = await task
+        report[name + "_reference"] = {**m, "ref_poses_per_s_during": round(
+            ref.rate(t0, time.monotonic()), 2)}
+        print(name, json.dumps(report[name], indent=1), report[name + "_reference"], flush=True)
+    if args.send:
+        report["send_backoff"] = await asyncio.to_thread(send_backoff, args.send_port)
+        print("send back-off", json.dumps(report["send_backoff"], indent=1), flush=True)
+    if args.browser:
+        t0 = time.monotonic()
+        report["browser"] = await asyncio.to_thread(browser_check, srv, args.page_port)
+        report["browser_reference"] = round(ref.rate(t0, time.monotonic()), 2)
+        print("browser", json.dumps(report["browser"], indent=1), flush=True)
     report["after"] = await measure(ref, srv, 5.0)
     print("after", report["after"], flush=True)
+    if args.fill_disk:
+        report["fill_disk"] = await fill_disk(ref, srv, Path(args.data_dir))
+        print("fill disk", json.dumps(report["fill_disk"], indent=1), flush=True)
     await ref.close()
     return report
 
@@ -367,6 +732,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json-points", type=int, default=None,
                    help="points of the second JSON flood (default: the most that fit max_json_bytes)")
     p.add_argument("--max-connections", type=int, default=1024)
+    p.add_argument("--port", type=int, default=None, help="the server's port (default: a free one)")
+    p.add_argument("--data-dir", default=None, help="the server's data dir (default: a temporary folder); "
+                   "a small filesystem for --fill-disk")
+    p.add_argument("--fill-disk", action="store_true", help="record the reference until the data disk is full")
+    p.add_argument("--idle-s", type=float, default=10.0, help="the server's session_idle_s")
+    p.add_argument("--departed", type=int, default=5, help="sensor names that stream and leave")
+    p.add_argument("--send", action=argparse.BooleanOptionalAction, default=True,
+                   help="movin send against fake broken servers")
+    p.add_argument("--send-port", type=int, default=18110)
+    p.add_argument("--browser", action="store_true", help="the origin check from a real Chromium page")
+    p.add_argument("--page-port", type=int, default=18150, help="where the other-origin page is served")
     p.add_argument("--out", default=str(ROOT / "runs" / "attack_server.json"))
     args = p.parse_args(argv)
     if args.attack:
@@ -376,7 +752,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(fn(int(port), *conv)), flush=True)
         return 0
 
-    env = {"MOVIN_MAX_CONNECTIONS": str(args.max_connections)}
+    env = {"MOVIN_MAX_CONNECTIONS": str(args.max_connections), "MOVIN_SESSION_IDLE_S": str(args.idle_s),
+           "MOVIN_MIN_FREE_BYTES": str(2 * 2**20)}
     if args.json_limits == "off":
         env.update(MOVIN_MAX_JSON_BYTES=str(4 * 2**20), MOVIN_JSON_BYTES_PER_S=str(2**40))
     if args.max_json_bytes:
@@ -389,18 +766,30 @@ def main(argv: list[str] | None = None) -> int:
         limit = int(env.get("MOVIN_MAX_JSON_BYTES", Settings().max_json_bytes))
         args.json_points = min(95_000, int(0.97 * limit / 26.7))
     work = Path(tempfile.mkdtemp(prefix="movin-attack-"))
-    srv = Server(str(work / "data"), free_port(), work / "server.log", env)
+    args.data_dir = args.data_dir or str(work / "data")
+    srv = Server(args.data_dir, args.port or free_port(), work / "server.log", env)
     load_before = os.getloadavg()
     try:
         report = asyncio.run(run(srv, args))
     finally:
-        srv.stop()
+        from websockets.sync.client import connect as sync_connect
+
+        held = []
+        for path in (f"/ws/pose/{REF}", f"/ws/points/{REF}", f"/ws/lidar/{REF}"):
+            try:
+                held.append(sync_connect(srv.ws + path, additional_headers=AUTH, open_timeout=5))
+            except Exception:  # noqa: BLE001 - a server that died already: its status says it
+                pass
+        srv.stop()  # SIGTERM, with these connections open
+        for ws in held:
+            ws.close()
+    report["sigterm_exit_status"] = srv.proc.returncode
     log = srv.log_path.read_text()
     report["server_log"] = {"tracebacks": log.count("Traceback"), "error_lines": log.count(" ERROR "),
                             "lines": len(log.splitlines()), "path": str(srv.log_path)}
     report["loadavg_before"], report["loadavg_after"] = load_before, os.getloadavg()
     report["json_limits"] = {"mode": args.json_limits, **{k: v for k, v in env.items() if "JSON" in k}}
-    print("server log", report["server_log"])
+    print("server log", report["server_log"], "exit status after SIGTERM", report["sigterm_exit_status"])
     print(f"load average before {load_before[0]:.2f}, after {report['loadavg_after'][0]:.2f} ({os.cpu_count()} cores)")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2))

@@ -361,7 +361,6 @@ def guarded_ws_protocol() -> Any:
 
     class LingeringWebSocketProtocol(WebSocketsSansIOProtocol):
         _lingering = False
-        _linger: asyncio.TimerHandle | None = None
 
         def handle_parser_exception(self) -> None:
             # The parent writes the close frame (1009 for a message too big) and closes the socket at
@@ -378,7 +377,9 @@ def guarded_ws_protocol() -> Any:
                 self.transport.write_eof()
             self.read_paused = False
             self.transport.resume_reading()
-            self._linger = self.loop.call_later(LINGER_S, self.transport.close)
+            # As the close timer: the app returning (it sees the disconnect at once) must not close
+            # the socket under the close frame either; the parent cancels it when the socket goes.
+            self.close_timer = self.loop.call_later(LINGER_S, self.transport.close)
 
         def data_received(self, data: bytes) -> None:
             if self._lingering:
@@ -389,12 +390,6 @@ def guarded_ws_protocol() -> Any:
             if self._lingering:
                 self.transport.close()
             return None
-
-        def connection_lost(self, exc: Exception | None) -> None:
-            if self._linger is not None:
-                self._linger.cancel()
-                self._linger = None
-            super().connection_lost(exc)
 
     return LingeringWebSocketProtocol
 
