@@ -425,30 +425,44 @@ async def bad_frames(srv: Server) -> dict:
 
 
 async def departed(srv: Server, n: int, idle_s: float) -> dict:
-    """Two waves of ``n`` new sensor names, each streaming 20 frames and leaving: the server's RSS
-    after each sensor, and after each wave was evicted (``session_idle_s`` = ``idle_s``)."""
+    """Sensors that come and go (``session_idle_s`` = ``idle_s``): ``n`` new names at once (the
+    memory of ``n`` sessions), all leaving; then ``n`` more one after the other, each evicted before
+    the next comes. The server's RSS at each step."""
     empty, _ = sim_frames()
-    out: dict = {"rss_mb_before": round(srv.rss_mb(), 1)}
-    for wave in (1, 2):
-        rss = []
-        for i in range(n):
-            name = f"visitor{wave}-{i}"
-            async with connect(f"{srv.ws}/ws/lidar/{name}", max_size=None, additional_headers=AUTH) as ws:
-                for k in range(20):
-                    await ws.send(encode_lidar_frame(time.time(), empty[k % len(empty)]))
-                    await asyncio.sleep(0.05)
-            rss.append(round(srv.rss_mb(), 1))
+    names = lambda: [s["sensor"] for s in httpx.get(f"{srv.url}/api/sensors").json()]  # noqa: E731
+
+    async def gone(name: str) -> float:
         t0 = time.monotonic()
-        while time.monotonic() - t0 < idle_s * 3 + 30:
-            names = [s["sensor"] for s in httpx.get(f"{srv.url}/api/sensors").json()]
-            if not any(name.startswith("visitor") for name in names):
-                break
-            await asyncio.sleep(0.5)
-        await asyncio.sleep(1.0)
-        out[f"wave {wave}"] = {"rss_mb_after_each_new_sensor": rss,
-                               "evicted_s_after_the_last_left": round(time.monotonic() - t0 - 1.0, 1),
-                               "rss_mb_after_eviction": round(srv.rss_mb(), 1)}
-    out["sessions_left"] = [s["sensor"] for s in httpx.get(f"{srv.url}/api/sensors").json()]
+        while name in names() and time.monotonic() - t0 < idle_s * 3 + 30:
+            await asyncio.sleep(0.25)
+        return round(time.monotonic() - t0, 1)
+
+    out: dict = {"rss_mb_before": round(srv.rss_mb(), 1)}
+    sockets = [await connect(f"{srv.ws}/ws/lidar/together{i}", max_size=None, additional_headers=AUTH)
+               for i in range(n)]
+    for k in range(20):
+        for ws in sockets:
+            await ws.send(encode_lidar_frame(time.time(), empty[k % len(empty)]))
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(0.5)
+    together = round(srv.rss_mb(), 1)
+    for ws in sockets:
+        await ws.close()
+    waits = [await gone(f"together{i}") for i in range(n)]
+    await asyncio.sleep(1.0)
+    out[f"{n} at once"] = {"rss_mb_with_all_connected": together,
+                           "mb_per_session": round((together - out["rss_mb_before"]) / n, 1),
+                           "evicted_s_after_leaving": max(waits), "rss_mb_after_eviction": round(srv.rss_mb(), 1)}
+    rss = []
+    for i in range(n):
+        async with connect(f"{srv.ws}/ws/lidar/visitor{i}", max_size=None, additional_headers=AUTH) as ws:
+            for k in range(20):
+                await ws.send(encode_lidar_frame(time.time(), empty[k % len(empty)]))
+                await asyncio.sleep(0.05)
+        await gone(f"visitor{i}")
+        rss.append(round(srv.rss_mb(), 1))
+    out[f"{n} one after the other"] = {"rss_mb_after_each_evicted": rss}
+    out["sessions_left"] = names()
     out["evicted_total"] = _metric(srv, "movin_sessions_evicted_total")
     return out
 
@@ -458,7 +472,23 @@ def _metric(srv: Server, name: str) -> float:
     return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.split("{")[0].split(" ")[0] == name)
 
 
-async def fill_disk(ref: Reference, srv: Server, data_dir: Path) -> dict:
+def _panel(srv: Server) -> dict:
+    """What the viewer's recording panel shows (Chromium, the server's own origin)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=["--no-sandbox",
+                                    "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        page = browser.new_page()
+        page.goto(f"{srv.url}/?sensor={REF}&token={TOKEN}")
+        page.wait_for_function("!document.getElementById('recError').classList.contains('hidden')", timeout=20000)
+        out = {"recError": page.inner_text("#recError"), "diskWarning": page.inner_text("#diskWarning"),
+               "button": page.inner_text("#recLabel")}
+        browser.close()
+    return out
+
+
+async def fill_disk(ref: Reference, srv: Server, data_dir: Path, browser: bool = False) -> dict:
     """Record the reference until the data disk is full: the state, a new start, the files, a calibration."""
     out: dict = {}
     async with httpx.AsyncClient(base_url=srv.url, headers=AUTH, timeout=30) as http:
@@ -489,6 +519,8 @@ async def fill_disk(ref: Reference, srv: Server, data_dir: Path) -> dict:
         metrics = (await http.get("/api/metrics")).text
         out["movin_recording_failures_total"] = [line for line in metrics.splitlines()
                                                  if line.startswith("movin_recording_failures_total")]
+    if browser:
+        out["viewer panel"] = await asyncio.to_thread(_panel, srv)
     files = sorted((data_dir / "recordings").glob("*"))
     out["files"] = {p.name: p.stat().st_size for p in files}
     out["zero-byte files"] = [p.name for p in files if p.stat().st_size == 0]
@@ -502,7 +534,7 @@ class FakeServer:
     """A websockets server on loopback that logs each connection's time; ``close_at_once``: it
     accepts, then closes with 1011 (the failure the issue measured)."""
 
-    def __init__(self, port: int, close_at_once: bool) -> None:
+    def __init__(self, port: int, close_at_once: bool, send_bytes: int = 0) -> None:
         from websockets.sync.server import serve
 
         self.connected: list[float] = []
@@ -512,6 +544,11 @@ class FakeServer:
             if close_at_once:
                 ws.close(1011, "internal error")
                 return
+            if send_bytes:
+                try:
+                    ws.send(b"x" * send_bytes)
+                except Exception:  # noqa: BLE001 - the client closes while it is sent
+                    pass
             for _ in ws:  # take frames until the client or shutdown closes
                 pass
 
@@ -553,6 +590,12 @@ def send_backoff(port: int, seconds: float = 20.0) -> dict:
     out["accept-then-close"] = {
         "seconds": seconds, "connections": len(t), "gaps_s": [round(b - a, 2) for a, b in zip(t, t[1:])],
         "lines printed": len(lines), "sample": [line for line in lines if "connection lost" in line][:4]}
+    fake = FakeServer(port, close_at_once=False, send_bytes=100 * 2**20)
+    proc = _movin_send(port)
+    time.sleep(8.0)
+    fake.close()
+    lines = _stop(proc).splitlines()
+    out["a 100 MB message from the server"] = [line for line in lines if "lost" in line][:2]
     fake = FakeServer(port, close_at_once=False)
     proc = _movin_send(port)
     time.sleep(4.0)
@@ -715,7 +758,7 @@ async def run(srv: Server, args) -> dict:
     report["after"] = await measure(ref, srv, 5.0)
     print("after", report["after"], flush=True)
     if args.fill_disk:
-        report["fill_disk"] = await fill_disk(ref, srv, Path(args.data_dir))
+        report["fill_disk"] = await fill_disk(ref, srv, Path(args.data_dir), args.browser)
         print("fill disk", json.dumps(report["fill_disk"], indent=1), flush=True)
     await ref.close()
     return report
@@ -736,7 +779,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data-dir", default=None, help="the server's data dir (default: a temporary folder); "
                    "a small filesystem for --fill-disk")
     p.add_argument("--fill-disk", action="store_true", help="record the reference until the data disk is full")
-    p.add_argument("--idle-s", type=float, default=10.0, help="the server's session_idle_s")
+    p.add_argument("--idle-s", type=float, default=4.0, help="the server's session_idle_s")
     p.add_argument("--departed", type=int, default=5, help="sensor names that stream and leave")
     p.add_argument("--send", action=argparse.BooleanOptionalAction, default=True,
                    help="movin send against fake broken servers")

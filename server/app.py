@@ -199,8 +199,11 @@ class Server:
         with self._lock:
             if not self._spare:
                 self._spare.append((estimator, ik))
+        sensor = session.sensor
+        del session, estimator, ik
+        _give_memory_back()
         self.metrics.inc("movin_sessions_evicted_total")
-        log.info("session %s closed: no frames for %g s (its calibration stays on disk)", session.sensor,
+        log.info("session %s closed: no frames for %g s (its calibration stays on disk)", sensor,
                  self.settings.session_idle_s)
 
     def disk(self) -> dict[str, Any]:
@@ -274,6 +277,19 @@ class Server:
         info = session.describe()
         info["clients"] = self.clients(session.sensor)
         return info
+
+
+def _give_memory_back() -> None:
+    """Return the freed heap to the system (glibc keeps it otherwise, and the server's RSS would
+    only grow as sensors come and go); nothing where there is no glibc."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 # --- request and response models -----------------------------------------------------------------

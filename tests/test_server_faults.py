@@ -453,3 +453,88 @@ def _stop_with_connections_open(proc, stack, sc, sig) -> None:
     assert "EXITED" in out and f"stopped by {signal.Signals(sig).name}" in err
     closes = [_until_closed(ws) for ws in clients]
     assert all(c is not None and c.code == 1012 for c in closes), closes  # "service restart", each one
+
+
+# --- in Chromium ----------------------------------------------------------------------------------------
+
+CHROMIUM = "/usr/bin/chromium"
+_OTHER_ORIGIN_PAGE = """<!doctype html><meta charset="utf-8"><script>
+function probe(url, frame) {
+  return new Promise((done) => {
+    const ws = new WebSocket(url), r = {opened: false, messages: 0};
+    ws.onopen = () => { r.opened = true; if (frame) ws.send(frame); };
+    ws.onmessage = () => { r.messages += 1; };
+    ws.onclose = (e) => { r.code = e.code; r.reason = e.reason; done(r); };
+  });
+}
+</script>"""
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"SKIPPED: needs Debian's chromium at {CHROMIUM}")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--use-angle=swiftshader",
+                                                              "--enable-unsafe-swiftshader", "--no-first-run"])
+        yield b
+        b.close()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_chromium_page_on_another_port_can_neither_read_poses_nor_send_frames(tmp_path, sc, browser):
+    import http.server
+    import threading
+
+    (tmp_path / "page").mkdir()
+    (tmp_path / "page" / "index.html").write_text(_OTHER_ORIGIN_PAGE)
+    handler = lambda *a, **kw: http.server.SimpleHTTPRequestHandler(*a, directory=str(tmp_path / "page"), **kw)  # noqa: E731
+    pages = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=pages.serve_forever, daemon=True).start()
+    try:
+        with _server(tmp_path) as srv, connect(f"{srv.ws_url}/ws/lidar/ref") as ws:
+            feeder = Feeder(ws, sc.people)
+            try:
+                page = browser.new_page()
+                page.goto(f"http://127.0.0.1:{pages.server_address[1]}/index.html")
+                base = f"ws://127.0.0.1:{srv.port}"
+                pose = page.evaluate(f"probe('{base}/ws/pose/ref')")
+                lidar = page.evaluate(f"probe('{base}/ws/lidar/browser', new Uint8Array(32))")
+                page.close()
+                for r in (pose, lidar):
+                    assert r["code"] == CLOSE_ORIGIN and r["messages"] == 0, r
+                    assert r["reason"].startswith("origin http://127.0.0.1:") and r["reason"].endswith("not allowed")
+                assert sensor_info(srv, "browser") is None
+            finally:
+                feeder.stop()
+    finally:
+        pages.shutdown()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_the_viewer_panel_shows_a_recording_that_failed_on_a_full_disk(tmp_path, sc, browser):
+    from server.viewer import vendor_missing
+
+    if vendor_missing():
+        pytest.skip("SKIPPED: three.js is not vendored: run scripts/setup.sh")
+    with _server(tmp_path) as srv, connect(f"{srv.ws_url}/ws/lidar/r") as ws:
+        srv.app.state.recordings.open_file = lambda p: FullDisk(p, 200_000)
+        feeder = Feeder(ws, sc.people)
+        try:
+            assert wait_until(lambda: (sensor_info(srv, "r") or {}).get("frames_processed", 0) > 2)
+            page = browser.new_page()
+            page.goto(f"{srv.url}/?sensor=r")  # the server's own origin: its writes pass the origin check
+            page.wait_for_function("document.getElementById('recLabel').textContent === 'Start recording'")
+            page.click("#btnRecord")
+            page.wait_for_function("!document.getElementById('recError').classList.contains('hidden')",
+                                   timeout=30_000)
+            text = page.inner_text("#recError")
+            assert text.startswith("Recording r-") and "failed: writing failed: [Errno 28] No space left" in text
+            assert page.inner_text("#recLabel") == "Start recording"
+            page.close()
+        finally:
+            feeder.stop()
