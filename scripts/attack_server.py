@@ -406,16 +406,22 @@ async def bad_frames(srv: Server) -> dict:
     far = np.concatenate([pts, [[3e38, 0, 0]]]).astype(np.float32)
     out = {}
     async with connect(f"{srv.ws}/ws/lidar/clock", max_size=None, additional_headers=AUTH) as ws:
-        for name, t, p in (("timestamp -1", -1.0, pts), ("timestamp 1e300", 1e300, pts),
-                           ("timestamp 1000", 1000.0, pts), ("timestamp 999 (backwards)", 999.0, pts),
-                           ("timestamp 1001, a point at 3e38", 1001.0, far)):
+        await ws.send(encode_lidar_frame(500.0, pts))  # the session first (a model load: seconds under load)
+        while httpx.get(f"{srv.url}/api/sensors/clock").json().get("frames_processed", 0) < 1:
+            await asyncio.sleep(0.1)
+        # (name, timestamp, points, an answer expected)
+        for name, t, p, answered in (("timestamp -1", -1.0, pts, True), ("timestamp 1e300", 1e300, pts, True),
+                                     ("timestamp 1000", 1000.0, pts, False),
+                                     ("timestamp 999 (backwards)", 999.0, pts, True),
+                                     ("timestamp 1001, a point at 3e38", 1001.0, far, False)):
             await ws.send(encode_lidar_frame(t, p))
             try:
-                reply = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                reply = json.loads(await asyncio.wait_for(ws.recv(), 10.0 if answered else 1.0))
                 out[name] = f"{reply['type']}: {reply['message'][:90]}"
             except asyncio.TimeoutError:
                 out[name] = "accepted (no reply)"
-        await asyncio.sleep(0.5)
+        while httpx.get(f"{srv.url}/api/sensors/clock").json().get("frames_processed", 0) < 4:
+            await asyncio.sleep(0.1)
     info = httpx.get(f"{srv.url}/api/sensors/clock").json()
     out["sensor counters"] = {k: info[k] for k in ("frames_in", "frames_rejected", "frames_repaired")}
     metrics = httpx.get(f"{srv.url}/api/metrics").text
@@ -444,7 +450,9 @@ async def departed(srv: Server, n: int, idle_s: float) -> dict:
         for ws in sockets:
             await ws.send(encode_lidar_frame(time.time(), empty[k % len(empty)]))
         await asyncio.sleep(0.05)
-    await asyncio.sleep(0.5)
+    while sum(s["sensor"].startswith("together") and s["frames_processed"] > 0
+              for s in httpx.get(f"{srv.url}/api/sensors").json()) < n:  # every session made, its model loaded
+        await asyncio.sleep(0.25)
     together = round(srv.rss_mb(), 1)
     for ws in sockets:
         await ws.close()
@@ -511,6 +519,15 @@ async def fill_disk(ref: Reference, srv: Server, data_dir: Path, browser: bool =
         out["reference after the disk filled"] = m
         r = await http.post(f"/api/sensors/{REF}/recordings")
         out["new start"] = f"{r.status_code} {r.json().get('detail', '')}"
+        filler = data_dir / "filler.bin"  # the failed take was cut back to its last flush: fill what that freed
+        with open(filler, "wb") as f:
+            try:
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+            except OSError:
+                pass
+        out["free after filling"] = (await http.get("/api/health")).json()["free_bytes"]
         r = await http.post(f"/api/sensors/{REF}/calibration/ground", json={"frames": 10})
         out["ground calibration on the full disk"] = f"{r.status_code} {r.json().get('detail', '')}"
         cal = await http.get(f"/api/sensors/{REF}/calibration?background=false")
@@ -521,6 +538,7 @@ async def fill_disk(ref: Reference, srv: Server, data_dir: Path, browser: bool =
                                                  if line.startswith("movin_recording_failures_total")]
     if browser:
         out["viewer panel"] = await asyncio.to_thread(_panel, srv)
+    filler.unlink()
     files = sorted((data_dir / "recordings").glob("*"))
     out["files"] = {p.name: p.stat().st_size for p in files}
     out["zero-byte files"] = [p.name for p in files if p.stat().st_size == 0]
@@ -583,7 +601,10 @@ def send_backoff(port: int, seconds: float = 20.0) -> dict:
     out: dict = {}
     fake = FakeServer(port, close_at_once=True)
     proc = _movin_send(port)
-    time.sleep(seconds)
+    t0 = time.monotonic()
+    while not fake.connected and time.monotonic() - t0 < 30:  # from its first connection (start-up: seconds)
+        time.sleep(0.01)
+    time.sleep(seconds - (time.monotonic() - fake.connected[0]) if fake.connected else 0)
     fake.close()
     lines = _stop(proc).splitlines()
     t = fake.connected
@@ -592,13 +613,18 @@ def send_backoff(port: int, seconds: float = 20.0) -> dict:
         "lines printed": len(lines), "sample": [line for line in lines if "connection lost" in line][:4]}
     fake = FakeServer(port, close_at_once=False, send_bytes=100 * 2**20)
     proc = _movin_send(port)
-    time.sleep(8.0)
+    t0 = time.monotonic()
+    while len(fake.connected) < 2 and time.monotonic() - t0 < 30:
+        time.sleep(0.1)
     fake.close()
     lines = _stop(proc).splitlines()
     out["a 100 MB message from the server"] = [line for line in lines if "lost" in line][:2]
     fake = FakeServer(port, close_at_once=False)
     proc = _movin_send(port)
-    time.sleep(4.0)
+    t0 = time.monotonic()
+    while not fake.connected and time.monotonic() - t0 < 30:  # movin send started and streaming
+        time.sleep(0.1)
+    time.sleep(2.0)
     fake.close()  # the server goes away ...
     down_at = time.monotonic()
     time.sleep(5.0)
@@ -710,6 +736,8 @@ async def run(srv: Server, args) -> dict:
     slow_thread.start()
     report["baseline"] = await measure(ref, srv, args.seconds)
     print("baseline", report["baseline"], flush=True)
+    if args.phases == "new":  # only the faults of issue 26
+        return await new_phases(ref, srv, args, report)
 
     proc = run_attack("bodies", srv.port)
     m = await measure(ref, srv, 3.0, proc)
@@ -735,7 +763,11 @@ async def run(srv: Server, args) -> dict:
     await asyncio.to_thread(slow_thread.join, 150)
     report["headers_never_end"] = slow
     print("headers never end", slow, flush=True)
+    return await new_phases(ref, srv, args, report)
 
+
+async def new_phases(ref: Reference, srv: Server, args, report: dict) -> dict:
+    """The faults of issue 26 (7-12 of the module docstring), the reference measured meanwhile."""
     for name, phase in (("origins", lambda: asyncio.to_thread(origins, srv)),
                         ("edges", lambda: asyncio.to_thread(edges, srv)),
                         ("bad_frames", lambda: bad_frames(srv)),
@@ -786,6 +818,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--send-port", type=int, default=18110)
     p.add_argument("--browser", action="store_true", help="the origin check from a real Chromium page")
     p.add_argument("--page-port", type=int, default=18150, help="where the other-origin page is served")
+    p.add_argument("--phases", choices=["all", "new"], default="all", help="new: only the faults of issue 26")
     p.add_argument("--out", default=str(ROOT / "runs" / "attack_server.json"))
     args = p.parse_args(argv)
     if args.attack:
