@@ -15,9 +15,10 @@ what was wrong, counted, and the connection goes on. So is a timestamp outside
 ``[0, max_timestamp_s]`` (Unix time or a device clock: negative or 1e300 is neither). Frames that
 are wrong but usable are repaired and counted (``movin_frames_repaired_total``), with at most one
 ``{"type": "warning", ...}`` every ``WARN_EVERY_S``: a timestamp not after the sensor's previous
-one (a clock stepped back) is moved just after it, by the time that passed at the server; points
-with a coordinate beyond ``max_coordinate_m`` are dropped (no LiDAR sees that far: a float32 of
-3e38 is a glitch, and it would wreck the segmenter's grid). Messages larger than
+one (a clock stepped back) is moved just after it, by the time that passed at the server, and the
+sensor's later timestamps by the same step (``check_frame``); points with a coordinate beyond
+``max_coordinate_m`` are dropped (no LiDAR sees that far: a float32 of 3e38 is a glitch, and it
+would wreck the segmenter's grid). Messages larger than
 ``Settings.max_message_bytes`` never reach this code: the WebSocket layer refuses them unread and
 closes with 1009 (message too big).
 
@@ -48,25 +49,32 @@ WARN_EVERY_S = 5.0  # at most one repair warning per connection this often
 
 
 def check_frame(timestamp: float, s_points: np.ndarray, *, previous: float | None, elapsed_s: float | None,
-                max_timestamp_s: float, max_coordinate_m: float) -> tuple[float, np.ndarray, list[str]]:
+                offset: float, max_timestamp_s: float, max_coordinate_m: float,
+                ) -> tuple[float, np.ndarray, float, list[str]]:
     """A decoded frame's timestamp and (N, 3) points, checked against the documented bounds.
 
-    Returns (timestamp, points, repairs): ``repairs`` names what was changed ("timestamp", "points").
-    ``previous``: the sensor's last timestamp, ``elapsed_s`` the server's time since it came.
-    Raises ``ProtocolError`` for a timestamp outside [0, max_timestamp_s].
+    ``previous``: the session's last timestamp, ``elapsed_s`` the server's time since it came,
+    ``offset`` what the sensor's clock is shifted by since it last stepped back (0.0 at first).
+    Returns (timestamp, points, offset, repairs): ``repairs`` names what was changed ("timestamp",
+    "points"). A clock that steps back is re-based once: this frame goes just after the previous
+    one (by the time that passed at the server) and later frames keep their own spacing, shifted by
+    the same step, so one step back is one repair, not one per frame. Raises ``ProtocolError`` for
+    a timestamp outside [0, max_timestamp_s].
     """
     if not 0.0 <= timestamp <= max_timestamp_s:
         raise ProtocolError(f"timestamp {timestamp:g} s is outside 0..{max_timestamp_s:g} s (Unix time or a "
                             "device clock in seconds)")
     repairs = []
-    if previous is not None and timestamp <= previous:
-        timestamp = previous + max(MIN_STEP_S, elapsed_s or 0.0)
+    shifted = timestamp + offset
+    if previous is not None and shifted <= previous:
+        offset = previous + max(MIN_STEP_S, elapsed_s or 0.0) - timestamp
+        shifted = timestamp + offset
         repairs.append("timestamp")
     inside = (np.abs(s_points) <= max_coordinate_m).all(axis=1)  # (N,)
     if not inside.all():
         s_points = s_points[inside]
         repairs.append("points")
-    return timestamp, s_points, repairs
+    return shifted, s_points, offset, repairs
 
 
 class TokenBucket:
@@ -152,9 +160,10 @@ async def run_ingest(websocket: WebSocket, server: Any, sensor: str, *, profile:
             try:
                 frame = await _decode(message, settings.max_points, settings.max_json_bytes)
                 elapsed = None if session.last_received is None else received - session.last_received
-                timestamp, s_points, repairs = check_frame(
+                timestamp, s_points, session.clock_offset, repairs = check_frame(
                     frame.timestamp, frame.points, previous=session.last_timestamp, elapsed_s=elapsed,
-                    max_timestamp_s=settings.max_timestamp_s, max_coordinate_m=settings.max_coordinate_m)
+                    offset=session.clock_offset, max_timestamp_s=settings.max_timestamp_s,
+                    max_coordinate_m=settings.max_coordinate_m)
             except ProtocolError as e:
                 session.frames_rejected += 1
                 server.metrics.inc("movin_frames_dropped_total", labels(sensor=sensor, reason="invalid"))

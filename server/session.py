@@ -171,6 +171,7 @@ class Session:
         self.ingest_left_at: float | None = None  # when the last driver disconnected
         self.last_timestamp: float | None = None  # the sensor's timestamp of the last frame submitted
         self.last_received: float | None = None  # and its time.perf_counter() at the server
+        self.clock_offset = 0.0  # added to a driver's timestamps since its clock last stepped back (ingest)
         self._rate_window: deque[float] = deque(maxlen=40)
         if calibration is not None:
             self.tracker.set_calibration(calibration)

@@ -338,14 +338,18 @@ def test_check_frame_bounds_and_repairs():
     kw = {"max_timestamp_s": 2.0 ** 32, "max_coordinate_m": 1000.0}
     for bad in (-1.0, 1e300, 2.0 ** 32 + 1):
         with pytest.raises(ProtocolError, match="outside 0..4.29497e\\+09 s"):
-            check_frame(bad, pts, previous=None, elapsed_s=None, **kw)
-    t, kept, repairs = check_frame(10.0, pts, previous=None, elapsed_s=None, **kw)
-    assert t == 10.0 and repairs == ["points"] and kept.tolist() == [[1.0, 2.0, 0.5], [-999.0, 0.0, 0.0]]
-    t, kept, repairs = check_frame(9.0, pts[:1], previous=10.0, elapsed_s=0.05, **kw)
-    assert t == pytest.approx(10.05) and repairs == ["timestamp"]  # stepped back: after the previous
-    t, _, repairs = check_frame(10.0, pts[:1], previous=10.0, elapsed_s=0.0, **kw)
-    assert t == pytest.approx(10.001) and repairs == ["timestamp"]
-    assert check_frame(10.1, pts[:1], previous=10.0, elapsed_s=0.05, **kw)[2] == []
+            check_frame(bad, pts, previous=None, elapsed_s=None, offset=0.0, **kw)
+    t, kept, offset, repairs = check_frame(10.0, pts, previous=None, elapsed_s=None, offset=0.0, **kw)
+    assert (t, offset, repairs) == (10.0, 0.0, ["points"])
+    assert kept.tolist() == [[1.0, 2.0, 0.5], [-999.0, 0.0, 0.0]]
+    # The clock steps back by 1 s: this frame goes after the previous one, the next ones keep their
+    # spacing, shifted by the same step; only the step is a repair.
+    t, _, offset, repairs = check_frame(9.05, pts[:1], previous=10.0, elapsed_s=0.05, offset=0.0, **kw)
+    assert t == pytest.approx(10.05) and offset == pytest.approx(1.0) and repairs == ["timestamp"]
+    t, _, offset, repairs = check_frame(9.10, pts[:1], previous=10.05, elapsed_s=0.05, offset=offset, **kw)
+    assert t == pytest.approx(10.10) and offset == pytest.approx(1.0) and repairs == []
+    t, _, _, repairs = check_frame(10.0, pts[:1], previous=10.0, elapsed_s=0.0, offset=0.0, **kw)
+    assert t == pytest.approx(10.001) and repairs == ["timestamp"]  # the same timestamp twice
 
 
 def test_bad_timestamps_are_refused_and_backwards_ones_and_far_points_repaired(tmp_path, sc):
