@@ -549,34 +549,49 @@ async def fill_disk(ref: Reference, srv: Server, data_dir: Path, browser: bool =
 
 
 class FakeServer:
-    """A websockets server on loopback that logs each connection's time; ``close_at_once``: it
-    accepts, then closes with 1011 (the failure the issue measured)."""
+    """A websockets server on loopback (its own event loop on a thread) that logs each connection's
+    time; ``close_at_once``: it accepts, then closes with 1011 (the failure the issue measured);
+    ``send_bytes``: it sends one message that big while it goes on reading the frames."""
 
     def __init__(self, port: int, close_at_once: bool, send_bytes: int = 0) -> None:
-        from websockets.sync.server import serve
+        from websockets.asyncio.server import serve
 
         self.connected: list[float] = []
+        self._loop = asyncio.new_event_loop()
+        ready = threading.Event()
 
-        def handle(ws):
+        async def handle(ws):
             self.connected.append(time.monotonic())
             if close_at_once:
-                ws.close(1011, "internal error")
+                await ws.close(1011, "internal error")
                 return
             if send_bytes:
-                try:
-                    ws.send(b"x" * send_bytes)
-                except Exception:  # noqa: BLE001 - the client closes while it is sent
+                async def big() -> None:
+                    try:
+                        await ws.send(b"x" * send_bytes)
+                    except Exception:  # noqa: BLE001 - the client closes with 1009 while it is sent
+                        pass
+
+                asyncio.ensure_future(big())
+            try:
+                async for _ in ws:  # take frames until the client or shutdown closes
                     pass
-            for _ in ws:  # take frames until the client or shutdown closes
+            except Exception:  # noqa: BLE001 - the client went away: what it said is the result
                 pass
 
-        self._server = serve(handle, "127.0.0.1", port, max_size=None)
-        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        async def main():
+            self._stop = asyncio.Event()
+            async with serve(handle, "127.0.0.1", port, max_size=None):
+                ready.set()
+                await self._stop.wait()
+
+        self._thread = threading.Thread(target=self._loop.run_until_complete, args=(main(),), daemon=True)
         self._thread.start()
+        ready.wait(10)
 
     def close(self) -> None:
-        self._server.shutdown()
-        self._thread.join(5)
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10)
 
 
 def _movin_send(port: int) -> subprocess.Popen:
