@@ -20,7 +20,9 @@ FastAPI) and prints a rate line every ``--report`` seconds: frames/s, points/fra
   connection ends it prints why: the close code and reason the server gave, "message too big"
   when the server sent more than ``MAX_MESSAGE_BYTES`` at once, or that it dropped without a close
   frame; reasons are cut to ``REASON_CHARS`` and a reason repeated many times in a row is printed
-  every ``REPEAT_EVERY`` times, with the count.
+  every ``REPEAT_EVERY`` times, with the count. A server that stops taking frames (it hangs, or
+  its network does) would block a send forever: a frame not taken within ``SEND_TIMEOUT_S`` drops
+  the connection ("stalled") and the back-off goes on from there.
 - A wrong or missing token (the server's ``MOVIN_TOKEN``; WebSocket close 1008) ends it at once
   with a message saying so, exit status 3; a sensor name the server refuses (fed by the server's
   own source, or taken over by another driver; close 4409) ends it with status 4.
@@ -33,6 +35,7 @@ import json
 import os
 import random
 import signal
+import socket
 import sys
 import threading
 import time
@@ -51,6 +54,7 @@ MAX_BACKOFF_S = 4.0
 JITTER = 0.25  # each wait is drawn in [1 - JITTER, 1 + JITTER] x the nominal one (never over the cap)
 STABLE_S = 5.0  # a connection up this long, with frames sent on it, resets the back-off
 MAX_MESSAGE_BYTES = 2 ** 20  # the largest message taken from the server (its answers are small JSON)
+SEND_TIMEOUT_S = 10.0  # a frame the server has not taken for this long: the connection is dropped
 REASON_CHARS = 100
 REPEAT_EVERY = 10
 CLOSE_NAMES = {1000: "normal closure", 1001: "going away", 1002: "protocol error", 1003: "unsupported data",
@@ -186,6 +190,9 @@ class Sender:
         self.backoff = Backoff()
         self._last_why: str | None = None
         self._repeats = 0
+        self._ws = None  # the connection streaming now, for the stall watchdog
+        self._send_started: float | None = None  # time.monotonic() when the send in progress began
+        self._stalled = False
 
     # --- the source thread ------------------------------------------------------------------
 
@@ -230,6 +237,7 @@ class Sender:
 
         reader = threading.Thread(target=self._read, name="send-source", daemon=True)
         reader.start()
+        threading.Thread(target=self._watch_sends, name="send-watchdog", daemon=True).start()
         previous_handler = self._stop_on_interrupt()
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
         self.print(f"send: {self.source.name} -> {self.endpoint}")
@@ -252,8 +260,10 @@ class Sender:
                 if self.stats.reconnects or self.stats.sent:
                     self.print(f"send: connected again to {self.endpoint}")
                 up_since, sent_before = time.monotonic(), self.stats.sent
+                self._stalled = False
                 try:
                     with ws:
+                        self._ws = ws
                         self._connected = True
                         self._ever_connected.set()
                         self._stream(ws)
@@ -271,14 +281,16 @@ class Sender:
                         break
                     self.stats.reconnects += 1
                     self._ended(up_since, sent_before)
-                    self._wait_retry(f"connection lost: {close_reason(e)}")
+                    self._wait_retry(f"connection lost: {self._stall_or(close_reason(e))}")
                 except OSError as e:  # the network went away under the socket
                     self.queue.clear()
                     self.stats.reconnects += 1
                     self._ended(up_since, sent_before)
-                    self._wait_retry(f"connection lost ({type(e).__name__}: {str(e)[:REASON_CHARS]})")
+                    why = f"{type(e).__name__}: {str(e)[:REASON_CHARS]}"
+                    self._wait_retry(f"connection lost: {self._stall_or(why)}")
                 finally:
                     self._connected = False
+                    self._ws = None
         except Refused as e:
             print(str(e), file=sys.stderr, flush=True)
             return e.exit_code
@@ -295,6 +307,22 @@ class Sender:
             self.print(f"movin send: the source stopped: {self._reader_error}")
             return 1
         return 0
+
+    def _stall_or(self, why: str) -> str:
+        return f"the server took no frame for {SEND_TIMEOUT_S:g} s (stalled)" if self._stalled else why
+
+    def _watch_sends(self) -> None:
+        """Drop a connection whose send has waited ``SEND_TIMEOUT_S``: shutting the socket down makes
+        the blocked send raise, and the main loop reconnects."""
+        while not self._stop.wait(0.25):
+            started, ws = self._send_started, self._ws
+            if started is None or ws is None or time.monotonic() - started <= SEND_TIMEOUT_S:
+                continue
+            self._stalled = True
+            try:
+                ws.socket.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
 
     def _ended(self, up_since: float, sent_before: int) -> None:
         """A connection ended: only one that stayed up ``STABLE_S`` and carried frames resets the back-off."""
@@ -327,7 +355,11 @@ class Sender:
             item = self.queue.get(0.2)
             if item is not None:
                 stamp, points = item
-                ws.send(encode_lidar_frame(stamp, points))
+                self._send_started = time.monotonic()
+                try:
+                    ws.send(encode_lidar_frame(stamp, points))
+                finally:
+                    self._send_started = None
                 self.stats.sent += 1
                 self.stats.points += len(points)
             self._drain_errors(ws)

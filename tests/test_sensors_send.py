@@ -472,3 +472,46 @@ def test_only_a_connection_that_stayed_up_and_carried_frames_resets_the_backoff(
     now[0] = 100.0 + send.STABLE_S
     sender._ended(100.0, 0)
     assert sender.backoff.failures == 0
+
+
+class _Firehose:
+    """A live source of 20,000-point frames as fast as they are taken (fills a stalled socket fast)."""
+
+    name, live = "firehose", True
+
+    def __init__(self) -> None:
+        from sensors.base import SourceStats
+
+        self.stats = SourceStats()
+        self._closed = threading.Event()
+        self._points = np.zeros((20_000, 3), np.float32)
+
+    def frames(self):
+        from sensors.base import SensorFrame
+
+        while not self._closed.is_set():
+            yield SensorFrame(self._points, time.time())
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        self._closed.set()
+
+
+def test_a_server_that_stops_taking_frames_is_dropped_as_stalled(monkeypatch):
+    from sensors import send
+
+    monkeypatch.setattr(send, "SEND_TIMEOUT_S", 0.5)
+    release = threading.Event()
+    server = _FakeServer(lambda ws: release.wait(30))  # accepts, never reads: the sends fill up and block
+    lines: list[str] = []
+    try:
+        sender = Sender(_Firehose(), f"ws://127.0.0.1:{server.port}", SENSOR, print_fn=lines.append)
+        sender.backoff = send.Backoff(0.01, 0.02, 0.0)
+        threading.Thread(target=lambda: (wait_for_lines(lines, "stalled", 60), sender._stop.set()),
+                         daemon=True).start()
+        assert sender.run() == 0
+    finally:
+        release.set()
+        server.close()
+    assert any(line.startswith("send: connection lost: the server took no frame for 0.5 s (stalled)")
+               for line in lines), lines
