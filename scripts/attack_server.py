@@ -354,9 +354,9 @@ def origins(srv: Server) -> dict:
                 with sync_connect(srv.ws + path, additional_headers={"Origin": origin, **AUTH}, open_timeout=5) as ws:
                     if "/lidar/" in path:  # ingest answers only errors: a frame, then a ping
                         ws.send(encode_lidar_frame(time.time(), np.zeros((1, 3), np.float32)))
-                        ws.ping().wait(5)
-                        out[f"WS {path} Origin {origin}"] = "open, a frame taken, ping answered"
-                        continue
+                        if ws.ping().wait(5):
+                            out[f"WS {path} Origin {origin}"] = "open, a frame taken, ping answered"
+                            continue
                     first = ws.recv(timeout=5)
                     out[f"WS {path} Origin {origin}"] = f"open, first message {len(first)} bytes"
             except Exception as e:  # noqa: BLE001 - the close is the result
