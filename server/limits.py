@@ -122,7 +122,7 @@ class RequestGuard:
         self._limits = [(b.method.upper(), re.compile(b.path), int(b.max_bytes)) for b in limits]
         self.allowed_origins = parse_origins(allowed_origins)
         self.metrics = metrics
-        self._logged: dict[str, float] = {}  # origin -> when it was last logged
+        self._logged: dict[str, float] = {}  # "kind origin" -> when it was last logged
 
     def origin_ok(self, scope: dict, headers: Headers) -> bool:
         origin = headers.get("origin")
@@ -133,7 +133,7 @@ class RequestGuard:
         return same_origin(origin, headers.get("host"), scope.get("scheme", "http"))
 
     def _refused_origin(self, kind: str, scope: dict, origin: str) -> str:
-        """Count and log (once per origin per ``_ORIGIN_LOG_EVERY_S``) a refusal; returns its reason."""
+        """Count and log (once per kind and origin per ``_ORIGIN_LOG_EVERY_S``) a refusal; returns its reason."""
         if self.metrics is not None:
             from server.metrics import labels
 
