@@ -102,8 +102,11 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
             l_trans = local_translations(root_w, rots, last.offsets, root="origin")
             pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
             rot[k], root[k], contacts[k], offsets[k] = rots, root_w, last.contacts, last.offsets
-        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets}
-    return {"pred": out, "gt": gt}
+        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets,
+                    "has_pose": np.array([p is not None for p in poses])}  # False: held from an earlier frame
+    # the session's clock, body and floor: what the 60 Hz ground truth needs (evaluation.upsample)
+    return {"pred": out, "gt": gt, "timestamps": np.asarray(stamps, dtype=np.float64),
+            "body": str(session["body"]), "floor_y": float(session["floor_y"]), "rate_hz": profile.rate_hz}
 
 
 def cmd_evaluate(argv: list[str]) -> int:

@@ -38,6 +38,7 @@ from calibration.calibrator import resolve_profile
 from calibration.errors import CalibrationError
 from server import ingest, stream, validation
 from server.auth import authorize_websocket, require_token
+from server.display import DisplayStreams
 from server.errors import Conflict, Failed, NotFound
 from server.hub import Hub
 from server.limits import RequestGuard, body_limits
@@ -47,6 +48,7 @@ from server.recorder import RecordingError
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
 from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
+from tracker.upsample import DEFAULT_METHOD, make_upsampler
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +75,9 @@ class Server:
 
         self.calibrator = Calibrator(settings.calibration_dir)
         self.encode_cache = stream.EncodeCache()
+        # the 60 Hz streams (server.display), on the skeleton of the loaded model
+        self.display = DisplayStreams(self.hub, factory=lambda: make_upsampler(
+            DEFAULT_METHOD, None if self.skeleton is None else self.skeleton.parents))
         self.started = time.time()
         self.on_startup: list[Callable[[], Any]] = []
         self.on_shutdown: list[Callable[[], Any]] = []
@@ -159,6 +164,7 @@ class Server:
             source.stop()
         for session in self.sessions_list():
             session.stop()
+        self.display.close()
 
     # --- clients ---------------------------------------------------------------------------------
 
@@ -513,4 +519,10 @@ def _websockets(app: FastAPI, server: Server) -> None:
             await ingest.send_error(websocket, f"sensor name {sensor!r} does not match {SENSOR_NAME}")
             await websocket.close(code=1008)
             return
-        await stream.run_pose_stream(websocket, server, sensor, fmt)
+        try:
+            rate = stream.parse_rate(websocket.query_params.get("rate"))
+        except ValueError as e:
+            await ingest.send_error(websocket, str(e))
+            await websocket.close(code=1008)
+            return
+        await stream.run_pose_stream(websocket, server, sensor, fmt, rate)

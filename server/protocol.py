@@ -43,7 +43,13 @@ MESSAGE_HEADER = struct.Struct("<4sHBBI")  # magic, version, message type, flags
 POSE_FIXED = struct.Struct("<IdHH")  # seq, timestamp s, joint count J, latency entry count K
 MSG_SKELETON = 1
 MSG_POSE = 2
-MESSAGE_TYPES = {MSG_SKELETON: "skeleton", MSG_POSE: "pose"}
+MSG_POSE_STAMPED = 3  # a pose with its rate, forecast flags and server times (``?rate=`` streams)
+MESSAGE_TYPES = {MSG_SKELETON: "skeleton", MSG_POSE: "pose", MSG_POSE_STAMPED: "pose (stamped)"}
+# rate, flags (bit 0 predicted, bit 1 corrected), source seq, source timestamp, horizon ms, and the
+# server's wall-clock seconds: source frame received, its pose ready, this message made
+STAMP = struct.Struct("<fBIdfddd")
+STAMP_PREDICTED, STAMP_CORRECTED = 1, 2
+SERVER_TIMES = ("received", "pose", "out")
 MAX_JOINTS = 1024  # a sanity bound for decoders; the Bandai skeleton has 22
 
 AXES = {"up": "+y", "forward": "+z", "handedness": "right"}
@@ -282,6 +288,38 @@ def pose_message(
     }
 
 
+def stamped_pose_message(pose: Mapping[str, Any], *, rate: float, predicted: bool, corrected: bool,
+                         source_seq: int, source_timestamp: float, horizon_ms: float,
+                         server_time: Mapping[str, float], joints: np.ndarray | None = None) -> dict:
+    """A ``pose_message`` with what a ``?rate=`` stream adds: its ``rate`` (Hz), whether the pose
+    is ``predicted`` (a forecast or a blend, not a frame's own pose) and the first made from a new
+    frame (``corrected``), the frame it was made from (``source_seq``, ``source_timestamp``, s),
+    how far past that frame it reaches (``horizon_ms``) and the server's wall-clock times (s) of
+    ``SERVER_TIMES``. ``joints`` (J, 3) world positions go to JSON only (the viewer draws them)."""
+    if not (_is_number(rate) and math.isfinite(rate) and 0 < rate <= 1000):
+        raise ProtocolError(f"rate must be a number in (0, 1000], got {rate!r}")
+    if not (isinstance(source_seq, (int, np.integer)) and 0 <= int(source_seq) < 2**32):
+        raise ProtocolError(f"source_seq must be an integer in 0..2**32-1, got {source_seq!r}")
+    if not math.isfinite(float(source_timestamp)):
+        raise ProtocolError(f"source_timestamp must be finite, got {source_timestamp!r}")
+    times = {}
+    for key in SERVER_TIMES:
+        value = server_time.get(key)
+        if value is None or not math.isfinite(float(value)):
+            raise ProtocolError(f"server_time[{key!r}] must be a finite number, got {value!r}")
+        times[key] = float(value)
+    out = dict(pose)
+    out.update({
+        "rate": int(rate) if float(rate).is_integer() else float(str(np.float32(rate))),
+        "predicted": bool(predicted), "corrected": bool(corrected), "source_seq": int(source_seq),
+        "source_timestamp": float(source_timestamp),
+        "horizon_ms": f32_values([horizon_ms], (1,), "horizon_ms")[0], "server_time": times,
+    })
+    if joints is not None:
+        out["joints"] = f32_values(joints, (len(out["rotations"]), 3), "joints")
+    return out
+
+
 def encode_json(message: Mapping[str, Any]) -> str:
     """A skeleton or pose message as compact JSON text (what ``?format=json`` clients receive)."""
     return json.dumps(message, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
@@ -304,6 +342,13 @@ def encode_binary(message: Mapping[str, Any]) -> bytes:
     if kind == "skeleton":
         payload = encode_json(message).encode("utf-8")
         msg_type = MSG_SKELETON
+    elif kind == "pose" and "rate" in message:
+        flags = (STAMP_PREDICTED if message["predicted"] else 0) | (STAMP_CORRECTED if message["corrected"] else 0)
+        times = message["server_time"]
+        payload = STAMP.pack(float(message["rate"]), flags, int(message["source_seq"]),
+                             float(message["source_timestamp"]), float(message["horizon_ms"]),
+                             *(float(times[k]) for k in SERVER_TIMES)) + _encode_pose_payload(message)
+        msg_type = MSG_POSE_STAMPED
     elif kind == "pose":
         payload = _encode_pose_payload(message)
         msg_type = MSG_POSE
@@ -379,6 +424,19 @@ def _decode_one(view: memoryview, at: int) -> tuple[dict, int]:
             raise ProtocolError(f"skeleton payload is not UTF-8 JSON: {e}") from None
     elif msg_type == MSG_POSE:
         message = _decode_pose_payload(payload)
+    elif msg_type == MSG_POSE_STAMPED:
+        if len(payload) < STAMP.size:
+            raise ProtocolError(f"stamped pose payload of {len(payload)} bytes is shorter than its "
+                                f"{STAMP.size}-byte stamp")
+        rate, flags, source_seq, source_ts, horizon, *times = STAMP.unpack_from(payload)
+        if flags & ~(STAMP_PREDICTED | STAMP_CORRECTED):
+            raise ProtocolError(f"unknown stamp flags 0x{flags:02x}")
+        pose = _decode_pose_payload(payload[STAMP.size:])
+        message = {**pose, "rate": int(rate) if float(rate).is_integer() else float(str(np.float32(rate))),
+                   "predicted": bool(flags & STAMP_PREDICTED), "corrected": bool(flags & STAMP_CORRECTED),
+                   "source_seq": source_seq, "source_timestamp": source_ts,
+                   "horizon_ms": float(str(np.float32(horizon))),
+                   "server_time": dict(zip(SERVER_TIMES, times, strict=True))}
     else:
         raise ProtocolError(f"unknown message type {msg_type} (known: {MESSAGE_TYPES})")
     return message, start + length

@@ -1,4 +1,15 @@
-"""``WS /ws/pose/{sensor}?format=json|binary``: the skeleton message, then one pose per frame.
+"""``WS /ws/pose/{sensor}?format=json|binary[&rate=20|60]``: the skeleton message, then the poses.
+
+Without ``rate`` a client gets one pose per processed frame, as every client always has. ``rate=60``
+gives the display-rate stream (``server.display``: the poses upsampled to 60 Hz, flagged as
+predicted); ``rate=20`` the sensor's own poses. Both are *stamped* (``server.protocol``'s
+``stamped_pose_message``: binary type 3, JSON with extra keys): the server's wall-clock times and
+the frame each pose was made from.
+
+A client may report when it applied a pose: a text message ``{"type": "applied", "seq": N,
+"pose_to_apply_ms": X}`` (X from the message's ``server_time.pose`` to the moment it showed it,
+same clock); the server keeps X in ``movin_stage_latency_seconds{stage="apply"}`` (docs/protocol.md,
+Latency). Anything else a client sends is read and ignored.
 
 Each client has its own bounded drop-oldest queue (``server.hub.AsyncQueueSubscriber``): a client
 that reads slowly (or never) loses its oldest poses, counted in
@@ -13,19 +24,37 @@ client how many frames it did not get.
 from __future__ import annotations
 
 import asyncio
+import json
+import math
 import time
 from collections import OrderedDict
 from typing import Any
 
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from server.display import RATES, DisplayPose, wall_times
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.limits import ClientStalled, close_stalled, send_within
 from server.metrics import labels
-from server.protocol import encode_binary, encode_json, pose_message
+from server.protocol import encode_binary, encode_json, pose_message, stamped_pose_message
 
 FORMATS = ("json", "binary")
 CLOSE_UNSUPPORTED = 1003
+MAX_REPORT_CHARS = 512  # a client's "applied" report; longer ones are ignored unparsed
+MAX_APPLY_MS = 10_000.0
+
+
+def parse_rate(value: str | None) -> int | None:
+    """The ``rate`` query parameter: None (the plain stream) or one of ``RATES``."""
+    if value is None:
+        return None
+    try:
+        rate = int(value)
+    except ValueError:
+        rate = -1
+    if rate not in RATES:
+        raise ValueError(f"query parameter 'rate': {value[:20]!r} is not one of {list(RATES)}")
+    return rate
 
 
 def result_message(result: FrameResult) -> dict:
@@ -34,6 +63,26 @@ def result_message(result: FrameResult) -> dict:
         raise ValueError(f"result_message: frame {result.seq} of {result.sensor!r} has no pose")
     return pose_message(result.seq, result.timestamp, pose.wire_root, pose.rotations, pose.offsets,
                         pose.contacts, result.latency_ms)
+
+
+def stamped_message(item: FrameResult | DisplayPose) -> dict:
+    """The stamped message of a 20 Hz result or a 60 Hz step (``?rate=`` streams)."""
+    if isinstance(item, DisplayPose):
+        step, src = item.step, item.source
+        latency = {**src.latency_ms, "upsample": item.upsample_ms}
+        base = pose_message(item.seq, step.time, step.pose.wire_root, step.pose.rotations, step.pose.offsets,
+                            step.pose.contacts, latency)
+        return stamped_pose_message(
+            base, rate=item.rate_hz, predicted=step.predicted, corrected=step.corrected, source_seq=src.seq,
+            source_timestamp=src.timestamp, horizon_ms=step.horizon_s * 1e3,
+            server_time={"received": item.t_received, "pose": item.t_pose, "out": item.t_out},
+            joints=step.pose.positions)
+    t_received, t_pose = wall_times(item)
+    assert item.pose is not None
+    return stamped_pose_message(
+        result_message(item), rate=20, predicted=False, corrected=True, source_seq=item.seq,
+        source_timestamp=item.timestamp, horizon_ms=0.0,
+        server_time={"received": t_received, "pose": t_pose, "out": time.time()}, joints=item.pose.positions)
 
 
 def encode(message: dict, fmt: str) -> str | bytes:
@@ -45,17 +94,18 @@ class EncodeCache:
 
     def __init__(self, size: int = 16) -> None:
         self._size = size
-        self._items: OrderedDict[tuple[str, int, str], str | bytes] = OrderedDict()
-        self._messages: OrderedDict[tuple[str, int], dict] = OrderedDict()
+        self._items: OrderedDict[tuple[str, int, str, int | None], str | bytes] = OrderedDict()
+        self._messages: OrderedDict[tuple[str, int, int | None], dict] = OrderedDict()
 
-    def get(self, result: FrameResult, fmt: str) -> str | bytes:
-        key = (result.sensor, result.seq, fmt)
+    def get(self, result: FrameResult | DisplayPose, fmt: str, rate: int | None = None) -> str | bytes:
+        key = (result.sensor, result.seq, fmt, rate)
         payload = self._items.get(key)
         if payload is None:
-            mkey = (result.sensor, result.seq)
+            mkey = (result.sensor, result.seq, rate)
             message = self._messages.get(mkey)
             if message is None:
-                message = self._messages[mkey] = result_message(result)
+                message = self._messages[mkey] = result_message(result) if rate is None else \
+                    stamped_message(result)  # type: ignore[arg-type]
                 while len(self._messages) > self._size:
                     self._messages.popitem(last=False)
             payload = self._items[key] = encode(message, fmt)
@@ -64,32 +114,42 @@ class EncodeCache:
         return payload
 
 
-async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str) -> None:
-    """Serve one accepted pose client until it disconnects."""
+async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str, rate: int | None = None) -> None:
+    """Serve one accepted pose client until it disconnects (``rate``: None, 20 or 60, ``parse_rate``)."""
     loop = asyncio.get_running_loop()
     lab = labels(sensor=sensor)
     sent_lab = labels(sensor=sensor, stage="sent")  # ingest receipt to the pose handed to this socket
-    sub = AsyncQueueSubscriber(loop, maxsize=server.settings.client_queue, accept=lambda r: r.pose is not None,
+    # the 60 Hz stream queues a few more steps: the same seconds of slack as the 20 Hz one
+    size = server.settings.client_queue * (3 if rate == 60 else 1)
+    sub = AsyncQueueSubscriber(loop, maxsize=size, accept=lambda r: r.pose is not None,
                                on_drop=lambda: server.metrics.inc("movin_client_frames_dropped_total", lab))
-    await _send(websocket, encode(server.hub.skeleton_message(), fmt))
-    handle = server.hub.subscribe(sensor, sub)
+    await _send(websocket, encode(_skeleton(server, rate), fmt))
+    if rate == 60:
+        key = server.display.subscribe(sensor, sub)
+        handle = None
+    else:
+        handle = server.hub.subscribe(sensor, sub)
     server.client_opened(sensor, "pose")
-    reader = asyncio.ensure_future(_drain_incoming(websocket, sub))
+    reader = asyncio.ensure_future(_drain_incoming(websocket, sub, server, sensor))
     try:
         while True:
             result = await sub.get()
             if result is None:  # the client went away (the reader closed the queue)
                 break
-            await send_within(websocket, server.encode_cache.get(result, fmt), server.settings.client_timeout_s)
+            await send_within(websocket, server.encode_cache.get(result, fmt, rate), server.settings.client_timeout_s)
             server.metrics.inc("movin_client_frames_sent_total", lab)
-            server.metrics.observe("movin_stage_latency_seconds", sent_lab, time.perf_counter() - result.received)
+            received = result.source.received if isinstance(result, DisplayPose) else result.received
+            server.metrics.observe("movin_stage_latency_seconds", sent_lab, time.perf_counter() - received)
     except (WebSocketDisconnect, RuntimeError, OSError):
         pass  # the client went away mid-send
     except ClientStalled:  # the one slow-client rule of every stream (server.limits)
         await close_stalled(websocket, server.metrics, sensor, "pose")
     finally:
         sub.close()
-        server.hub.unsubscribe(handle)
+        if handle is None:
+            server.display.unsubscribe(key)
+        else:
+            server.hub.unsubscribe(handle)
         reader.cancel()
         server.client_closed(sensor, "pose")
 
@@ -101,13 +161,42 @@ async def _send(websocket: WebSocket, payload: str | bytes) -> None:
         await websocket.send_text(payload)
 
 
-async def _drain_incoming(websocket: WebSocket, sub: AsyncQueueSubscriber) -> None:
-    """Read (and ignore) what the client sends; when it goes away, close its queue."""
+def _skeleton(server: Any, rate: int | None) -> dict:
+    message = server.hub.skeleton_message()
+    return message if rate is None else {**message, "fps": rate}
+
+
+def parse_report(text: str) -> float | None:
+    """The pose-to-apply milliseconds of an ``applied`` report, or None for anything else."""
+    if len(text) > MAX_REPORT_CHARS:
+        return None
+    try:
+        obj = json.loads(text)
+    except (ValueError, RecursionError):
+        return None
+    if not isinstance(obj, dict) or obj.get("type") != "applied":
+        return None
+    ms = obj.get("pose_to_apply_ms")
+    if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms) or \
+            not 0.0 <= ms <= MAX_APPLY_MS:
+        return None
+    return float(ms)
+
+
+async def _drain_incoming(websocket: WebSocket, sub: AsyncQueueSubscriber, server: Any, sensor: str) -> None:
+    """Read what the client sends (its ``applied`` reports count, the rest is ignored); when it
+    goes away, close its queue."""
+    apply_lab = labels(sensor=sensor, stage="apply")
     try:
         while True:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 return
+            text = message.get("text")
+            if text:
+                ms = parse_report(text)
+                if ms is not None:
+                    server.metrics.observe("movin_stage_latency_seconds", apply_lab, ms / 1e3)
     except (WebSocketDisconnect, RuntimeError):
         return
     finally:

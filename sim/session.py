@@ -19,7 +19,7 @@ from model.bvh import Motion, read_bvh
 from model.rotations import matrix_from_quat
 from model.sensor import SensorSpec
 from model.skeleton import BANDAI_JOINTS
-from sim.body import BodyMesh, BodyShape, body_motion, build_body, estimate_floor, reference_pose
+from sim.body import BodyMesh, BodyShape, body_motion, build_body, estimate_floor, fold_root, reference_pose
 from sim.lidar import LidarNoise, Mount, Scan, make_sensor
 from sim.profiles import SensorProfile, get_profile, grid_profile
 from sim.room import Room, floor_only, random_room
@@ -403,3 +403,23 @@ def save_session(path: str | Path, session: dict[str, np.ndarray]) -> None:
 def load_session(path: str | Path) -> dict[str, np.ndarray]:
     """Read and check a session file; scalars come back as 0-d arrays (use .item() or str())."""
     return SessionFile.load(path).arrays
+
+
+def ground_truth_at_rate(clip: Motion | str | Path, shape: BodyShape, floor_y: float, rate_hz: float,
+                         sensor_rate_hz: float) -> Motion:
+    """The ground truth of a session at another rate (60 Hz for the upsampled stream), from the same
+    first frame: the clip resampled to ``rate_hz`` on the session's body (``body_motion``), with the
+    root scaled about the same centre as the ``sensor_rate_hz`` ground truth, so that every
+    ``rate_hz / sensor_rate_hz``-th frame is the session's ground-truth frame."""
+    fast = load_motion(clip, rate_hz)
+    gt = body_motion(fast, shape, floor_y=floor_y)
+    if not shape.is_original:  # body_motion scales about the clip's mean root: the session's rate's mean
+        slow = fold_root(load_motion(clip, sensor_rate_hz))
+        centre_slow = slow.l_translations[:, 1].mean(axis=0)
+        centre_fast = fold_root(fast).l_translations[:, 1].mean(axis=0)
+        shift = (1.0 - shape.leg_scale) * (centre_slow - centre_fast)
+        shift[1] = 0.0  # the vertical centre is the floor at both rates
+        l_trans = gt.l_translations.copy()
+        l_trans[:, 1] += shift
+        gt = Motion(gt.skeleton, gt.l_rotations, l_trans, gt.frame_time)
+    return gt
