@@ -54,7 +54,7 @@ def batch(clips: list, index: list[tuple[int, int]], cfg, rng: np.random.Generat
           root_noise: float) -> tuple[np.ndarray, np.ndarray]:
     """Inputs (B, n_in) and targets (B, n_out) (unnormalised) of the given windows."""
     from model.rotations import quat_from_axis_angle
-    from tracker.upsample import _log_delta, forecast_features
+    from tracker.upsample import forecast_features, log_delta
 
     past = np.arange(-3 * (cfg.past - 1), 1, 3)  # (P,) 60 Hz offsets of the frames it sees
     ahead = np.arange(1, cfg.steps + 1)
@@ -75,7 +75,7 @@ def batch(clips: list, index: list[tuple[int, int]], cfg, rng: np.random.Generat
         roots = roots + rng.normal(0.0, root_noise, roots.shape)
     times = (past[None] / 60.0).repeat(B, 0)
     x, base_rot, base_root, R = forecast_features(times, roots, rots, cfg)
-    t_rot = _log_delta(clean_rot1[:, None], f_rots[:, :, 1:])  # (B, S, J-1, 3) the clean motion
+    t_rot = log_delta(clean_rot1[:, None], f_rots[:, :, 1:])  # (B, S, J-1, 3) the clean motion
     t_root = np.einsum("bji,bsj->bsi", R, f_roots - clean_root1[:, None])  # (B, S, 3)
     y = np.concatenate([(t_rot - base_rot).reshape(B, cfg.steps, -1), t_root - base_root], -1).reshape(B, -1)
     return x.astype(np.float32), y.astype(np.float32)

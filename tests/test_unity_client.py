@@ -65,6 +65,7 @@ def build(tmp_path_factory) -> Path:
     core = _cs(PACKAGE / "Runtime" / "Core")
     _mcs(out / "MovinTests.exe", core + _cs(PACKAGE / "Tests"))
     _mcs(out / "movin-console.exe", core + _cs(PACKAGE / "Samples~" / "Console"))
+    _mcs(out / "movin-latency.exe", core + _cs(PACKAGE / "Samples~" / "Latency"))
     return out
 
 
@@ -214,7 +215,7 @@ def test_package_manifest_and_assemblies():
     assert re.fullmatch(r"[a-z0-9-]+(\.[a-z0-9-]+){2,}", manifest["name"]), manifest["name"]
     assert re.fullmatch(r"\d+\.\d+\.\d+", manifest["version"]) and manifest["license"] == "Apache-2.0"
     assert re.fullmatch(r"\d{4}\.\d", manifest["unity"])
-    assert {s["path"] for s in manifest["samples"]} == {"Samples~/SceneSetup", "Samples~/Console"}
+    assert {s["path"] for s in manifest["samples"]} == {"Samples~/SceneSetup", "Samples~/Console", "Samples~/Latency"}
     for sample in manifest["samples"]:
         assert (PACKAGE / sample["path"] / "README.md").exists()
     for name in ("README.md", "CHANGELOG.md", "LICENSE"):
@@ -227,6 +228,7 @@ def test_package_manifest_and_assemblies():
         "Movin.Client.Editor",
         "Movin.Client.Tests",
         "Movin.Client.Samples.Console",
+        "Movin.Client.Samples.Latency",
     }
     assert asmdefs["Movin.Client"]["references"] == ["Movin.Client.Core"]
     assert asmdefs["Movin.Client.Editor"]["includePlatforms"] == ["Editor"]

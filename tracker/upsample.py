@@ -43,22 +43,16 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from scipy.special import erf
 
-from model.kinematics import forward_kinematics
-from model.pose import PoseFrame, local_translations
-from model.rotations import (
-    axis_angle_from_quat,
-    quat_conj,
-    quat_from_axis_angle,
-    quat_mul,
-    quat_normalize,
-    quat_slerp,
-)
+from model.kinematics import fk_positions_quats_floats, fk_tree
+from model.pose import HIPS, PoseFrame
+from model.rotations import matrix_from_quat, quat_conj, quat_normalize
 
 RATE_HZ = 60.0  # the display rate of the upsampled stream
 SENSOR_HZ = 20.0  # the rate the forecasters are made for
 MAX_HORIZON_S = 0.15  # forecast at most this far past the newest frame (covers one dropped frame)
-SETTLE = 1.5  # how fast a correction is blended out, per 60 Hz step (chosen on validation)
+SETTLE = 0.7  # how fast a correction is blended out, per 60 Hz step (chosen on validation)
 METHODS = ("learned", "constant-velocity", "interpolation")
 WEIGHTS = Path(__file__).resolve().parent / "weights" / "upsampler.pt"
 
@@ -81,47 +75,82 @@ class KeyPose:
                    np.asarray(pose.offsets, dtype=np.float64), np.asarray(pose.contacts, dtype=np.float64))
 
 
-def _log_delta(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
+def left_matrices(q: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices L with L @ p = q * p (xyzw), for (..., 4) q: the products of many
+    joints in one einsum (``qmul``)."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
+                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], -2)
+
+
+def qmul(left: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """q * p for L = left_matrices(q): (..., 4, 4), (..., 4) -> (..., 4)."""
+    return np.einsum("...ik,...k->...i", left, p)
+
+
+def exp_map(u: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors -> (..., 4) unit quaternions (``quat_from_axis_angle``, fewer calls)."""
+    angle = np.sqrt(np.einsum("...i,...i->...", u, u))[..., None]  # (..., 1)
+    half = 0.5 * angle
+    k = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, 1e-12), 0.5)
+    return np.concatenate([u * k, np.cos(half)], axis=-1)
+
+
+def log_map(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions -> (..., 3) rotation vectors (``axis_angle_from_quat``, fewer calls)."""
+    q = q * np.where(q[..., 3:] < 0, -1.0, 1.0)
+    s = np.sqrt(np.einsum("...i,...i->...", q[..., :3], q[..., :3]))[..., None]
+    angle = 2.0 * np.arctan2(s, q[..., 3:])
+    return q[..., :3] * np.where(s > 1e-8, angle / np.maximum(s, 1e-12), 2.0)
+
+
+def log_delta(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) of q_from^-1 q_to: the delta in q_from's own frame."""
-    return axis_angle_from_quat(quat_mul(quat_conj(q_from), q_to))
-
-
-def _apply_delta(q: np.ndarray, aa: np.ndarray) -> np.ndarray:
-    return quat_mul(q, quat_from_axis_angle(aa))
+    return log_map(qmul(left_matrices(quat_conj(q_from)), q_to))
 
 
 class Forecaster(Protocol):
-    """Poses after the newest observed frame, from the observed frames only."""
+    """Poses after the newest observed frame, from the observed frames only, as offsets from it:
+    the rotation of joint j at a horizon is ``newest.rotations[j] * exp(u[j])``."""
 
     name: str
     delay_s: float  # how far the poses it gives lag the grid time (0: a forecast)
+    continuous: bool  # its poses never jump at a new frame: nothing to blend
 
     def reset(self) -> None: ...
 
     def observe(self, key: KeyPose) -> None: ...
 
-    def predict(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(root (3,), local rotations (J, 4)) at ``horizon_s`` >= 0 after the newest frame."""
+    def tangent(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(root (3,), rotation vectors u (J, 3)) at ``horizon_s`` after the newest frame (any
+        sign: a small negative one reaches back to the steps just shown)."""
         ...
 
 
 class _History:
-    """The last few key poses, oldest first."""
+    """The last few key poses, oldest first, and the newest frame-to-frame rotation delta."""
+
+    continuous = False
 
     def __init__(self, size: int) -> None:
         self.keys: deque[KeyPose] = deque(maxlen=size)
+        self._d: np.ndarray | None = None  # (J, 3) log(q0^-1 q1) of the last two frames
 
     def reset(self) -> None:
         self.keys.clear()
+        self._d = None
 
     def observe(self, key: KeyPose) -> None:
         self.keys.append(key)
+        self._d = log_delta(self.keys[-2].rotations, key.rotations) if len(self.keys) > 1 else None
 
-
-def _cv(k0: KeyPose, k1: KeyPose, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
-    s = horizon_s / max(k1.time - k0.time, 1e-3)
-    root = k1.root + s * (k1.root - k0.root)
-    return root, _apply_delta(k1.rotations, s * _log_delta(k0.rotations, k1.rotations))
+    def _cv(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+        k1 = self.keys[-1]
+        if self._d is None:
+            return k1.root, np.zeros((len(k1.rotations), 3))
+        k0 = self.keys[-2]
+        s = horizon_s / max(k1.time - k0.time, 1e-3)
+        return k1.root + s * (k1.root - k0.root), s * self._d
 
 
 class ConstantVelocity(_History):
@@ -133,11 +162,8 @@ class ConstantVelocity(_History):
     def __init__(self) -> None:
         super().__init__(2)
 
-    def predict(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
-        if len(self.keys) < 2:
-            k = self.keys[-1]
-            return k.root, k.rotations
-        return _cv(self.keys[-2], self.keys[-1], horizon_s)
+    def tangent(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._cv(horizon_s)
 
 
 class DelayedInterpolation(_History):
@@ -151,15 +177,15 @@ class DelayedInterpolation(_History):
         super().__init__(2)
         self.delay_s = float(delay_s)
 
-    def predict(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def tangent(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
         k1 = self.keys[-1]
-        if len(self.keys) < 2:
-            return k1.root, k1.rotations
+        if self._d is None:
+            return k1.root, np.zeros((len(k1.rotations), 3))
         k0 = self.keys[-2]
         dt = max(k1.time - k0.time, 1e-3)
         u = min(max((k1.time + horizon_s - self.delay_s - k0.time) / dt, 0.0), 1.0)
-        root = k0.root + u * (k1.root - k0.root)
-        return root, quat_slerp(k0.rotations, k1.rotations, u)
+        # slerp(q0, q1, u) = q1 exp((u - 1) d)
+        return k0.root + u * (k1.root - k0.root), (u - 1.0) * self._d
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,11 +213,10 @@ class ForecastConfig:
         return self.steps * ((self.n_joints - 1) * 3 + 3)
 
 
-def _headings(q_pelvis: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations about +y that face each pelvis' forward (+z) direction, (..., 4) xyzw."""
-    from model.rotations import quat_apply
-
-    fwd = quat_apply(q_pelvis, np.broadcast_to([0.0, 0.0, 1.0], q_pelvis.shape[:-1] + (3,)))
+def _headings(m_pelvis: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations about +y that face each pelvis' forward (+z) direction, from its
+    (..., 3, 3) rotation matrix."""
+    fwd = m_pelvis[..., :, 2]
     yaw = np.arctan2(fwd[..., 0], fwd[..., 2])
     c, s = np.cos(yaw), np.sin(yaw)
     z, o = np.zeros_like(c), np.ones_like(c)
@@ -204,19 +229,19 @@ def forecast_features(times: np.ndarray, roots: np.ndarray, rotations: np.ndarra
     (B, P, 3), local rotations (B, P, J, 4) -> x (B, n_in); the constant-velocity base of every
     predicted step, (B, steps, J-1, 3) rotation vectors from the newest frame's rotations and
     (B, steps, 3) root displacements in its heading frame; and that frame R (B, 3, 3)."""
-    from model.rotations import matrix_from_quat
-
     B = times.shape[0]
     rot1 = rotations[:, -1, 1:]  # (B, J-1, 4)
-    R = _headings(rotations[:, -1, 1])  # (B, 3, 3) heading -> world
-    deltas = _log_delta(rot1[:, None], rotations[:, :-1, 1:])  # (B, P-1, J-1, 3)
+    m1 = matrix_from_quat(rot1)  # (B, J-1, 3, 3)
+    R = _headings(m1[:, 0])  # (B, 3, 3) heading -> world
+    inv1 = left_matrices(quat_conj(rot1))[:, None]  # (B, 1, J-1, 4, 4)
+    deltas = log_map(qmul(inv1, rotations[:, :-1, 1:]))  # (B, P-1, J-1, 3)
     disp = np.einsum("bji,bpj->bpi", R, roots[:, :-1] - roots[:, -1:])  # (B, P-1, 3) R^T d
-    sixd = matrix_from_quat(rot1)[..., :, :2].reshape(B, -1)  # (B, (J-1)*6)
+    sixd = m1[..., :, :2].reshape(B, -1)  # (B, (J-1)*6)
     x = np.concatenate([np.concatenate([deltas.reshape(B, cfg.past - 1, -1), disp], -1).reshape(B, -1),
                         sixd, roots[:, -1, 1:2]], axis=-1)
     dt = np.maximum(times[:, -1] - times[:, -2], 1e-3)  # (B,)
     s = np.arange(1, cfg.steps + 1)[None] / cfg.rate_hz / dt[:, None]  # (B, steps)
-    v_rot = _log_delta(rotations[:, -2, 1:], rot1)  # (B, J-1, 3)
+    v_rot = -deltas[:, -1]  # (B, J-1, 3): log(q0^-1 q1) = -log(q1^-1 q0)
     v_root = np.einsum("bji,bj->bi", R, roots[:, -1] - roots[:, -2])  # (B, 3)
     return x, s[..., None, None] * v_rot[:, None], s[..., None] * v_root[:, None], R
 
@@ -256,7 +281,9 @@ class LearnedForecaster(_History):
         self.net = build_forecast_net(self.cfg)
         self.net.load_state_dict(ck["state_dict"])
         self.net.eval()
-        self._torch = torch
+        # batch 1 runs faster as numpy matmuls than through torch's dispatch (the same float32 math)
+        self._layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+                        for m in self.net if isinstance(m, torch.nn.Linear)]
         self.x_mean = np.asarray(ck["x_mean"], dtype=np.float32)
         self.x_std = np.asarray(ck["x_std"], dtype=np.float32)
         self.y_std = np.asarray(ck["y_std"], dtype=np.float32)
@@ -270,55 +297,53 @@ class LearnedForecaster(_History):
         super().observe(key)
         self._cached = None
 
+    def forward(self, xn: np.ndarray) -> np.ndarray:
+        """The network on one normalised input (n_in,) -> (n_out,), float32, exact GELU."""
+        h = xn
+        for i, (w, b) in enumerate(self._layers):
+            h = h @ w + b
+            if i < len(self._layers) - 1:
+                h = 0.5 * h * (1.0 + erf(h * np.float32(1.0 / math.sqrt(2.0))))
+        return h
+
     def _even(self) -> bool:
-        keys = list(self.keys)
+        keys = self.keys
         if len(keys) < self.cfg.past:
             return False
-        dts = np.diff([k.time for k in keys])
         period = 1.0 / self.cfg.sensor_hz
-        return bool(np.all(np.abs(dts - period) < 0.25 * period))
+        return all(abs(keys[i + 1].time - keys[i].time - period) < 0.25 * period for i in range(len(keys) - 1))
 
     def _trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Rotations (steps+1, J, 4) and roots (steps+1, 3) at 0, 1, ... steps grid steps."""
+        """Rotation vectors (steps+1, J, 3) from the newest frame's rotations and roots (steps+1, 3)
+        at 0, 1, ... steps grid steps."""
         if self._cached is None:
             keys = list(self.keys)
             k1 = keys[-1]
             x, base_rot, base_root, R = forecast_features(
                 np.array([[k.time for k in keys]]), np.stack([k.root for k in keys])[None],
                 np.stack([k.rotations for k in keys])[None], self.cfg)
-            xn = ((x[0] - self.x_mean) / self.x_std).astype(np.float32)
-            with self._torch.inference_mode():
-                y = self.net(self._torch.from_numpy(xn)[None])[0].numpy()  # (n_out,)
+            y = self.forward(((x[0] - self.x_mean) / self.x_std).astype(np.float32))
             y = (y * self.y_std).reshape(self.cfg.steps, -1)  # (steps, (J-1)*3 + 3)
             moving = self.cfg.n_joints - 1
-            aa = base_rot[0] + y[:, : moving * 3].reshape(self.cfg.steps, moving, 3)
-            root_h = base_root[0] + y[:, moving * 3:]
-            R = R[0]
-            rots = np.empty((self.cfg.steps + 1, self.cfg.n_joints, 4))
-            rots[0] = k1.rotations
-            rots[1:, 0] = k1.rotations[0]
-            rots[1:, 1:] = _apply_delta(k1.rotations[None, 1:], aa)
-            roots = np.vstack([k1.root, k1.root + root_h @ R.T])
-            self._cached = (rots, roots)
+            us = np.zeros((self.cfg.steps + 1, self.cfg.n_joints, 3))
+            us[1:, 1:] = base_rot[0] + y[:, : moving * 3].reshape(self.cfg.steps, moving, 3)
+            roots = np.vstack([k1.root, k1.root + (base_root[0] + y[:, moving * 3:]) @ R[0].T])
+            self._cached = (us, roots)
         return self._cached
 
-    def predict(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def tangent(self, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
         if horizon_s < 0.0 or not self._even():
-            if len(self.keys) < 2:
-                k = self.keys[-1]
-                return k.root, k.rotations
-            return _cv(self.keys[-2], self.keys[-1], horizon_s)
-        rots, roots = self._trajectory()
+            return self._cv(horizon_s)
+        us, roots = self._trajectory()
         u = horizon_s * self.cfg.rate_hz  # in grid steps
         if u >= self.cfg.steps:  # past what it was trained for: continue the last predicted step's velocity
             extra = u - self.cfg.steps
-            root = roots[-1] + extra * (roots[-1] - roots[-2])
-            return root, _apply_delta(rots[-1], extra * _log_delta(rots[-2], rots[-1]))
-        i = int(math.floor(max(u, 0.0)))
-        f = max(u, 0.0) - i
+            return roots[-1] + extra * (roots[-1] - roots[-2]), us[-1] + extra * (us[-1] - us[-2])
+        i = int(u)
+        f = u - i
         if f < 1e-9:
-            return roots[i], rots[i]
-        return roots[i] + f * (roots[i + 1] - roots[i]), quat_slerp(rots[i], rots[i + 1], f)
+            return roots[i], us[i]
+        return roots[i] + f * (roots[i + 1] - roots[i]), us[i] + f * (us[i + 1] - us[i])
 
 
 def make_forecaster(method: str, checkpoint: str | Path | None = None) -> Forecaster:
@@ -366,6 +391,9 @@ class Upsampler:
             raise ValueError(f"Upsampler: max_horizon_s must be within (0, 2] s, got {max_horizon_s!r}")
         self.forecaster = forecaster
         self.parents = np.asarray(parents)
+        if self.parents[HIPS] != 0 or self.parents[0] != -1:
+            raise ValueError("Upsampler: needs joint 0 as the root and joint 1 (the pelvis) as its child")
+        self._tree = fk_tree(self.parents)
         self.rate_hz = float(rate_hz)
         self.settle = float(settle)
         self._decay = math.exp(-self.settle)
@@ -383,6 +411,7 @@ class Upsampler:
         self._err: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._shown_hist: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=2)  # (step, root, rot)
         self._fresh = False  # the next step is a correction
+        self._left: np.ndarray | None = None  # (J, 4, 4) left products by the newest frame's rotations
 
     @property
     def anchor(self) -> float | None:
@@ -417,17 +446,19 @@ class Upsampler:
             self._n = max(self._n, first)
         self.forecaster.observe(key)
         self._last, self._fresh = key, True
+        self._left = left_matrices(key.rotations)  # q1 * p for every joint
         self._err = None
         hist = [h for h in self._shown_hist if self._n - h[0] <= 3]  # shown just before this step
-        if len(hist) == 2 and not getattr(self.forecaster, "continuous", False):
+        if len(hist) == 2 and not self.forecaster.continuous:
+            inv = left_matrices(quat_conj(key.rotations))
             errs = []
             for m, root, rot in hist:
-                n_root, n_rot = self.forecaster.predict(self.grid_time(m) - t)
-                errs.append((root - n_root, _log_delta(n_rot, rot)))
+                n_root, n_u = self.forecaster.tangent(self.grid_time(m) - t)
+                errs.append((root - n_root, log_map(qmul(inv, rot)) - n_u))
             (m0, _, _), (m1, _, _) = hist
             gap = max(m1 - m0, 1)
-            (r0, q0), (r1, q1) = errs
-            self._err = (m1, r1, q1, (r1 - r0) / gap, (q1 - q0) / gap)
+            (r0, u0), (r1, u1) = errs
+            self._err = (m1, r1, u1, (r1 - r0) / gap, (u1 - u0) / gap)
 
     def _weights(self, n: int) -> tuple[float, float]:
         """Shares of the correction's offset and of its per-step change left at step n."""
@@ -441,16 +472,16 @@ class Upsampler:
         """What the stream shows at step n: the forecast, plus what is left of the correction
         (critically damped: position and velocity continuous with the steps before it)."""
         assert self._last is not None
-        root, rot = self.forecaster.predict(self.grid_time(n) - self._last.time)
+        root, u = self.forecaster.tangent(self.grid_time(n) - self._last.time)
         w_e, w_v = self._weights(n)
         if max(w_e, w_v) > 1e-3:
             assert self._err is not None
-            _, e_root, e_rot, v_root, v_rot = self._err
+            _, e_root, e_u, v_root, v_u = self._err
             root = root + w_e * e_root + w_v * v_root
-            rot = _apply_delta(rot, w_e * e_rot + w_v * v_rot)
+            u = u + w_e * e_u + w_v * v_u
         else:
             w_e = 0.0
-        return root, rot, w_e
+        return root, qmul(self._left, exp_map(u)), w_e
 
     def next(self) -> UpsampledPose | None:
         """The next grid step, or None when it lies past ``max_horizon_s`` after the newest frame."""
@@ -461,8 +492,10 @@ class Upsampler:
         tau = self.grid_time(n)
         root, rot, weight = self._shown(n)
         key = self._last
-        l_trans = local_translations(root, rot, key.offsets, root="origin")
-        positions, _ = forward_kinematics(self.parents, l_trans, rot)
+        l_trans = key.offsets.copy()
+        l_trans[0] = 0.0
+        l_trans[HIPS] = root  # joint_Root at the origin, the pelvis carrying the world position
+        positions = np.array(fk_positions_quats_floats(self._tree, l_trans.tolist(), rot.tolist()))
         pose = PoseFrame(root, rot, key.offsets, key.contacts, positions)
         out = UpsampledPose(n, tau - self.forecaster.delay_s, key.time, max(tau - key.time, 0.0), self._fresh,
                             weight, pose)

@@ -17,6 +17,16 @@ namespace Movin.Client
         [Range(0f, 0.5f)]
         float _playoutDelay = 0.1f;
 
+        [SerializeField, Tooltip("Auto: a 60 Hz stream (?rate=60) plays at most one frame late, the 20 Hz stream PlayoutDelay late")]
+        MovinPlayoutMode _playoutMode = MovinPlayoutMode.Auto;
+
+        [SerializeField, Tooltip("Display-rate streams: render this far behind the newest frame, seconds (at most one frame)")]
+        [Range(0f, 0.05f)]
+        float _displayDelay = (float)MovinPlayout.DefaultDisplayDelay;
+
+        [SerializeField, Tooltip("Tell the server, twice a second, how long a pose took from the server to the screen")]
+        bool _reportApplied = true;
+
         [SerializeField, Tooltip("Reconnect after a failure, with exponential backoff")]
         bool _reconnect = true;
 
@@ -30,9 +40,18 @@ namespace Movin.Client
         int _skeletonVersion = -1;
         bool _hasPose;
         string _configError = "";
+        double _poseToApplyMs = double.NaN, _lastReport;
 
         public string Url { get { return _url; } }
         public float PlayoutDelay { get { return _playoutDelay; } set { _playoutDelay = Mathf.Clamp(value, 0f, 0.5f); } }
+        public MovinPlayoutMode PlayoutMode { get { return _playoutMode; } set { _playoutMode = value; } }
+        /// The delay in force, seconds: PlayoutDelay, or the display delay on a display-rate stream.
+        public double EffectiveDelay
+        {
+            get { return MovinPlayout.Delay(_playoutMode, _skeleton == null ? 0.0 : _skeleton.Fps, _playoutDelay, _displayDelay); }
+        }
+        /// Pose-to-apply of the last shown pose, ms (NaN on the plain stream, which has no server times).
+        public double PoseToApplyMs { get { return _poseToApplyMs; } }
 
         public MovinConnectionState State { get { return _client == null ? MovinConnectionState.Stopped : _client.State; } }
         public string LastError { get { return _configError.Length > 0 ? _configError : _client == null ? "" : _client.LastError; } }
@@ -95,6 +114,7 @@ namespace Movin.Client
         void OnValidate()
         {
             _playoutDelay = Mathf.Clamp(_playoutDelay, 0f, 0.5f);
+            _displayDelay = Mathf.Clamp(_displayDelay, 0f, 0.05f);
             _maxBackoff = Mathf.Max(0.5f, _maxBackoff);
             try { MovinClient.ParseUrl(_url); _configError = ""; }
             catch (System.ArgumentException e) { _configError = e.Message; }
@@ -112,7 +132,14 @@ namespace Movin.Client
                 _pose = skeleton == null ? null : MovinPose.Allocate(skeleton.JointCount);
                 _hasPose = false;
             }
-            if (_pose != null) _hasPose = _client.Sample(_playoutDelay, _pose) || _hasPose;
+            if (_pose == null) return;
+            bool sampled = _client.Sample(EffectiveDelay, _pose);
+            _hasPose = sampled || _hasPose;
+            if (!sampled || !_pose.Stamp.HasStamp) return;
+            _poseToApplyMs = (MovinClient.WallNow - _pose.Stamp.ServerPose) * 1000.0;
+            double now = _client.Now;
+            if (_reportApplied && now - _lastReport >= 0.5 && _client.ReportApplied(_pose.Seq, _poseToApplyMs))
+                _lastReport = now;
         }
     }
 }

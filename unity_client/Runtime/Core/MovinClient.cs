@@ -45,7 +45,7 @@ namespace Movin.Client.Core
         int _skeletonVersion;
         string _lastError = "";
         long _framesReceived, _framesDropped, _messagesRejected, _queueOverflows;
-        bool _haveSeq;
+        bool _haveSeq, _reporting;
         uint _lastSeq;
         float _pipelineLatencyMs = float.NaN;
         double _lastPoseLocal = double.NaN, _frameInterval = double.NaN;
@@ -155,6 +155,38 @@ namespace Movin.Client.Core
                 return n;
             }
         }
+
+        /// Tells the server when a pose was shown: pose-to-apply, ms from the pose's server_time.pose
+        /// (a stamped stream) to now, on the same wall clock. At most one report in flight; false
+        /// when not connected or one is still being sent. Allocates: call it a few times a second.
+        public bool ReportApplied(uint seq, double poseToApplyMs)
+        {
+            if (double.IsNaN(poseToApplyMs) || double.IsInfinity(poseToApplyMs) || poseToApplyMs < 0) return false;
+            ClientWebSocket socket;
+            lock (_gate)
+            {
+                socket = _socket;
+                if (socket == null || _state != MovinConnectionState.Streaming || _reporting) return false;
+                _reporting = true;
+            }
+            var text = "{\"type\":\"applied\",\"seq\":" + seq + ",\"pose_to_apply_ms\":"
+                + poseToApplyMs.ToString("0.###", System.Globalization.CultureInfo.InvariantCulture) + "}";
+            try
+            {
+                socket.SendAsync(new ArraySegment<byte>(Encoding.UTF8.GetBytes(text)), WebSocketMessageType.Text, true,
+                    CancellationToken.None).ContinueWith(t => { lock (_gate) _reporting = false; });
+                return true;
+            }
+            catch (Exception)
+            {
+                lock (_gate) _reporting = false;
+                return false;
+            }
+        }
+
+        /// Seconds since 1970 on this machine's wall clock (the server stamps with the same kind).
+        public static double WallNow { get { return (DateTime.UtcNow - Epoch).TotalSeconds; } }
+        static readonly DateTime Epoch = new DateTime(1970, 1, 1, 0, 0, 0, DateTimeKind.Utc);
 
         void SetState(MovinConnectionState state) { lock (_gate) _state = state; }
         void SetError(string error) { lock (_gate) _lastError = error; }
@@ -293,6 +325,7 @@ namespace Movin.Client.Core
                 _framesDropped += pose.Seq - _lastSeq - 1;
             _haveSeq = true;
             _lastSeq = pose.Seq;
+            pose.ReceivedAt = now;
             var newest = _buffer.Newest;
             if (newest != null && pose.Timestamp < newest.Timestamp - PoseBuffer.RestartSeconds) _clock.Reset();
             if (_buffer.Push(pose)) _clock.Observe(now, pose.Timestamp);

@@ -13,6 +13,8 @@ namespace Movin.Client.Core
         public const int MaxJoints = 1024;
         public const byte TypeSkeleton = 1;
         public const byte TypePose = 2;
+        public const byte TypePoseStamped = 3;
+        public const int StampSize = 45;
 
         static readonly UTF8Encoding StrictUtf8 = new UTF8Encoding(false, true);
 
@@ -73,6 +75,24 @@ namespace Movin.Client.Core
             }
             if (type == TypePose)
                 return new MovinMessage { Kind = MovinMessageKind.Pose, Pose = DecodePosePayload(data, start, (int)length) };
+            if (type == TypePoseStamped)
+            {
+                if (length < StampSize)
+                    throw new MovinProtocolException("stamped pose payload of " + length + " bytes is shorter than its " + StampSize + "-byte stamp");
+                byte stampFlags = data[start + 4];
+                if ((stampFlags & ~3) != 0)
+                    throw new MovinProtocolException("unknown stamp flags 0x" + stampFlags.ToString("x2"));
+                var stamped = DecodePosePayload(data, start + StampSize, (int)length - StampSize);
+                stamped.Stamp = new MovinStamp
+                {
+                    HasStamp = true, Rate = F32(data, start), Predicted = (stampFlags & 1) != 0,
+                    Corrected = (stampFlags & 2) != 0, SourceSeq = U32(data, start + 5),
+                    SourceTimestamp = F64(data, start + 9), HorizonMs = F32(data, start + 17),
+                    ServerReceived = F64(data, start + 21), ServerPose = F64(data, start + 29),
+                    ServerOut = F64(data, start + 37),
+                };
+                return new MovinMessage { Kind = MovinMessageKind.Pose, Pose = stamped };
+            }
             return new MovinMessage { Kind = MovinMessageKind.Unknown, Text = "binary type " + type };
         }
 
@@ -221,7 +241,32 @@ namespace Movin.Client.Core
                 pose.LatencyStages[i] = m.Key;
                 pose.LatencyMs[i] = (float)m.Value.Number;
             }
+            if (o.Get("rate") != null) pose.Stamp = ReadStamp(o);
             return pose;
+        }
+
+        static MovinStamp ReadStamp(JsonValue o)
+        {
+            var times = o.Get("server_time");
+            if (times == null || times.Kind != JsonKind.Object)
+                throw new MovinProtocolException("a stamped pose needs an object 'server_time'");
+            double sourceSeq = Num(o, "source_seq");
+            if (sourceSeq < 0 || sourceSeq > uint.MaxValue || sourceSeq != Math.Floor(sourceSeq))
+                throw new MovinProtocolException("source_seq must be an integer in 0..2^32-1, got " + sourceSeq);
+            return new MovinStamp
+            {
+                HasStamp = true, Rate = Num(o, "rate"), Predicted = Bool(o, "predicted"), Corrected = Bool(o, "corrected"),
+                SourceSeq = (uint)sourceSeq, SourceTimestamp = Num(o, "source_timestamp"),
+                HorizonMs = (float)Num(o, "horizon_ms"), ServerReceived = Num(times, "received"),
+                ServerPose = Num(times, "pose"), ServerOut = Num(times, "out"),
+            };
+        }
+
+        static bool Bool(JsonValue o, string key)
+        {
+            var v = o.Get(key);
+            if (v == null || v.Kind != JsonKind.Bool) throw new MovinProtocolException("'" + key + "' must be true or false");
+            return v.Bool;
         }
 
         static JsonValue Wrap(JsonValue v) { var a = JsonValue.NewArray(); a.Items.Add(v); return a; }

@@ -42,6 +42,10 @@ namespace Movin.Client.Core
         public float ContactLeft, ContactRight;
         public string[] LatencyStages;
         public float[] LatencyMs;
+        /// Client clock (MovinClient.Now, seconds) when the message arrived; NaN for a sampled pose.
+        public double ReceivedAt = double.NaN;
+        /// What a stamped stream (?rate=20|60) adds; HasStamp false on the plain stream.
+        public MovinStamp Stamp;
 
         public int JointCount { get { return Rotations.Length; } }
 
@@ -93,6 +97,8 @@ namespace Movin.Client.Core
             dst.ContactRight = ContactRight;
             dst.LatencyStages = LatencyStages;
             dst.LatencyMs = LatencyMs;
+            dst.ReceivedAt = ReceivedAt;
+            dst.Stamp = Stamp;
         }
 
         /// dst = the pose between a (t = 0) and b (t = 1): positions, offsets and contacts lerp,
@@ -119,7 +125,22 @@ namespace Movin.Client.Core
             dst.ContactRight = a.ContactRight + (b.ContactRight - a.ContactRight) * t;
             dst.LatencyStages = b.LatencyStages;
             dst.LatencyMs = b.LatencyMs;
+            dst.ReceivedAt = double.NaN;
+            dst.Stamp = t > 0f ? b.Stamp : a.Stamp; // the newest frame the pose shows
         }
+    }
+
+    /// A stamped pose's rate, forecast flags, source frame and the server's wall-clock times
+    /// (seconds since 1970, time.time() on the server). docs/protocol.md, binary type 3.
+    public struct MovinStamp
+    {
+        public bool HasStamp;
+        public double Rate;
+        public bool Predicted, Corrected;
+        public uint SourceSeq;
+        public double SourceTimestamp;
+        public float HorizonMs;
+        public double ServerReceived, ServerPose, ServerOut;
     }
 
     /// One decoded stream message: exactly one of Skeleton / Pose is set, by Kind.
