@@ -36,6 +36,42 @@ def stage_percentiles(results: list) -> tuple[int, dict[str, dict[str, float]]]:
     }
 
 
+def upsample_costs(poses: list, repeats: int = 3) -> dict[str, dict]:
+    """Per-frame cost of each upsampler on these (time, pose) frames, as the live stream runs it: a
+    frame's push and its corrected step (``frame``), one forecast step (``step``), and the mean per
+    60 Hz output step over everything (``per_output_step``), ms."""
+    import time
+
+    from tracker.upsample import METHODS, make_upsampler
+
+    out: dict[str, dict] = {}
+    for method in METHODS:
+        up = make_upsampler(method)
+        frame_ms, step_ms, total, n_out = [], [], 0.0, 0
+        for _ in range(repeats):
+            up.reset()
+            for t, pose in poses:
+                if pose is None:
+                    continue
+                t0 = time.perf_counter()
+                forecast = list(up.steps_before(t))
+                t1 = time.perf_counter()
+                up.push(t, pose)
+                corrected = up.next()
+                t2 = time.perf_counter()
+                frame_ms.append((t2 - t1) * 1e3)
+                if forecast:
+                    step_ms.append((t1 - t0) * 1e3 / len(forecast))
+                total += (t2 - t0) * 1e3
+                n_out += len(forecast) + (corrected is not None)
+        out[method] = {
+            "frame": {p: round(float(np.percentile(frame_ms, q)), 3) for p, q in PERCENTILES},
+            "step": {p: round(float(np.percentile(step_ms, q)), 3) for p, q in PERCENTILES},
+            "per_output_step_mean": round(total / max(n_out, 1), 3), "output_steps": n_out // repeats,
+        }
+    return out
+
+
 def cmd_bench(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="movin bench", description="Per-stage latency percentiles at batch 1, one core.")
     ap.add_argument("--checkpoint")
@@ -45,6 +81,8 @@ def cmd_bench(argv: list[str]) -> int:
                     help="also time the frames paced at this rate, as a sensor sends them (0: back to back only; "
                          "default: the sensor's, 20 Hz for mlx)")
     ap.add_argument("--json", help="write the JSON here too")
+    ap.add_argument("--upsample", action="store_true",
+                    help="also time the 60 Hz upsampler (tracker.upsample) on the tracker's poses, every method")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
                     help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
     args = ap.parse_args(argv)
@@ -88,6 +126,9 @@ def cmd_bench(argv: list[str]) -> int:
         return len(results), n_person, stages
 
     n, n_person, stages = timed(0.0)
+    if args.upsample:
+        tracker = build_tracker(est, calibration=calibration, smoothing=SmoothingConfig(rate_hz=profile.rate_hz))
+        poses = [(float(t), r.pose) for t, r in zip(stamps, tracker.run(reps, stamps), strict=True)]
     report = {
         "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                     "model_backend": est.backend},
@@ -97,6 +138,8 @@ def cmd_bench(argv: list[str]) -> int:
         "returns_per_frame": round(float(np.mean([len(f) for f in clip])), 1),
         "stages_ms": stages,
     }
+    if args.upsample:
+        report["upsample_ms"] = upsample_costs(poses[WARM_UP:])
     if args.rate > 0:
         print(f"bench: {n} frames back to back done; now {args.frames + WARM_UP} paced at {args.rate:g} Hz "
               f"({(args.frames + WARM_UP) / args.rate:.0f} s)", file=sys.stderr)

@@ -159,6 +159,9 @@ def cmd_infer(argv: list[str]) -> int:
     ap.add_argument("--lost-after", type=int, default=LOST_AFTER,
                     help="frames without a person before it counts as lost, as the server's lost_after")
     ap.add_argument("--json", help="also write the per-frame poses as JSON here")
+    ap.add_argument("--rate", type=float, default=None, metavar="HZ",
+                    help="write the display-rate stream instead (60: the poses a ?rate=60 client gets, "
+                    "upsampled causally by tracker.upsample, from the first pose)")
     args = ap.parse_args(argv)
     from model.bvh import write_bvh
     from model.runtime import PoseEstimator
@@ -177,7 +180,18 @@ def cmd_infer(argv: list[str]) -> int:
     # the sensor's rate, to 0.01 Hz: a device clock's microsecond jitter (or epoch timestamps' float64
     # rounding) must not change the BVH's frame time
     fps = round(float(1.0 / np.median(steps)), 2) if len(steps) and np.median(steps) > 0 else 20.0
-    motion, first = poses_to_motion([r.pose for r in results], fps=fps)
+    if args.rate is None:
+        motion, first = poses_to_motion([r.pose for r in results], fps=fps)
+    else:
+        from tracker.upsample import RATE_HZ, display_rate_poses
+
+        if args.rate != RATE_HZ:
+            raise SystemExit(f"movin infer: --rate must be {RATE_HZ:g} (the display rate), got {args.rate:g}")
+        first = next((k for k, r in enumerate(results) if r.pose is not None), None)
+        if first is None:
+            raise SystemExit("movin infer: no frame had a person in view: nothing to write")
+        _, fast = display_rate_poses([(r.timestamp, r.pose) for r in results], rate_hz=args.rate)
+        motion, _ = poses_to_motion(fast, fps=args.rate)
     write_bvh(args.out, motion)
     if args.json:
         Path(args.json).write_text(json.dumps([

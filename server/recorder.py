@@ -535,8 +535,11 @@ def repair_recording(path: str | os.PathLike[str]) -> int:
 # --- BVH export ------------------------------------------------------------------------------------
 
 
-def recording_motion(rec: Recording, *, fps: float = 20.0):
+def recording_motion(rec: Recording, *, fps: float = 20.0, upsample: bool = False):
     """The recorded poses as a ``model.bvh.Motion`` sampled at ``fps`` on the recording's clock.
+
+    ``upsample``: first turn the 20 Hz poses into the display-rate stream a live ``?rate=60``
+    client got (``tracker.upsample``, causal: forecasts and blends), sampled at its own grid.
 
     Frame k is the pose at ``t0 + k / fps`` (t0 the first pose's timestamp), interpolated between
     the two recorded poses around it (slerp, lerp): dropped frames and moments without a person are
@@ -560,6 +563,13 @@ def recording_motion(rec: Recording, *, fps: float = 20.0):
     parents = np.asarray(sk_msg.get("parents", default.parents))
     J = len(names)
     t = np.array([p.timestamp for p in poses])  # (P,)
+    if upsample:
+        from tracker.upsample import display_rate_poses
+
+        times, fast = display_rate_poses([(p.timestamp, p) for p in poses], rate_hz=fps)
+        keep = [k for k, p in enumerate(fast) if p is not None]
+        t = np.asarray(times)[keep]
+        poses = [fast[k] for k in keep]
     arrays = stack_poses(poses)
     rot = quat_unroll(arrays["rotations"], axis=0)  # (P, J, 4)
     if rot.shape[1:] != (J, 4) or arrays["offsets"].shape[1:] != (J, 3):
@@ -583,13 +593,14 @@ def recording_motion(rec: Recording, *, fps: float = 20.0):
 
 
 def export_bvh(recording: str | os.PathLike[str] | Recording, out: str | os.PathLike[str], *,
-               fps: float = 20.0) -> Path:
-    """Write the recording's motion as BVH (centimetres, the Bandai joint names) to ``out``."""
+               fps: float = 20.0, upsample: bool = False) -> Path:
+    """Write the recording's motion as BVH (centimetres, the Bandai joint names) to ``out``
+    (``upsample``: the display-rate stream, ``recording_motion``)."""
     from model.bvh import write_bvh
 
     rec = recording if isinstance(recording, Recording) else read_recording(recording, points=False)
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp")
-    write_bvh(tmp, recording_motion(rec, fps=fps), positions="auto")
+    write_bvh(tmp, recording_motion(rec, fps=fps, upsample=upsample), positions="auto")
     os.replace(tmp, out)
     return out

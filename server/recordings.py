@@ -24,9 +24,9 @@ import re
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, Depends, FastAPI, Query
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
@@ -199,20 +199,21 @@ class Recordings:
 
     # --- export --------------------------------------------------------------------------------------
 
-    def bvh(self, rid: str) -> Path:
+    def bvh(self, rid: str, rate: int = 20) -> Path:
+        """The BVH export: the recorded 20 Hz poses, or (rate 60) the display-rate stream."""
         path = self.path(rid)
-        out = path.with_suffix(".bvh")
+        out = path.with_suffix(".bvh" if rate == 20 else f".{rate}hz.bvh")
         active = self._active_by_id(rid) is not None
         if not active and out.is_file() and out.stat().st_mtime >= path.stat().st_mtime:
             return out
-        target = path.with_name(f".{rid}.partial.bvh") if active else out
-        return export_bvh(path, target)
+        target = path.with_name(f".{rid}.partial{'' if rate == 20 else f'.{rate}hz'}.bvh") if active else out
+        return export_bvh(path, target, fps=float(rate), upsample=rate != 20)
 
     def delete(self, rid: str) -> None:
         if self._active_by_id(rid) is not None:
             raise Conflict(f"recording {rid!r} is running; stop it first")
         path = self.path(rid)
-        for p in (path, path.with_suffix(".bvh")):
+        for p in (path, path.with_suffix(".bvh"), path.with_suffix(".60hz.bvh")):
             p.unlink(missing_ok=True)
         self._info_cache.pop(rid, None)
 
@@ -267,8 +268,10 @@ def router(recordings: Recordings) -> APIRouter:
     @r.get("/recordings/{rid}.bvh", response_class=FileResponse,
            responses={200: {"content": {"text/plain": {}}, "description": "BVH file"},
                       404: {"description": "No such recording"}, 422: {"description": "No poses recorded"}})
-    async def recording_bvh(rid: str = RecordingId) -> FileResponse:
-        path = await run_in_threadpool(recordings.bvh, rid)
+    async def recording_bvh(rid: str = RecordingId,
+                            rate: Literal[20, 60] = Query(20, description="20: the recorded poses; 60: the "
+                                                          "display-rate stream (docs/recordings.md)")) -> FileResponse:
+        path = await run_in_threadpool(recordings.bvh, rid, rate)
         return FileResponse(path, media_type="text/plain; charset=utf-8", filename=f"{rid}.bvh")
 
     @r.get("/recordings/{rid}.mcap", response_class=FileResponse,

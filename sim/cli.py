@@ -50,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="random: walls, ceiling and props from the seed; floor: a floor only")
     ap.add_argument("--gt-bvh", metavar="GT.bvh",
                     help="write the ground-truth motion (sensor rate, on the body simulated) as BVH")
+    ap.add_argument("--gt-rate", type=float, default=None, metavar="HZ",
+                    help="write --gt-bvh at this rate instead (60: against `movin infer --rate 60`), from "
+                    "the same first frame")
     ap.add_argument("--preview", metavar="PNG", help="draw one frame to a PNG")
     ap.add_argument("--preview-frame", type=int, default=None, metavar="K",
                     help="session frame to draw (counting empty frames); default: the clip's middle frame")
@@ -74,6 +77,8 @@ def cmd_simulate(argv: list[str]) -> int:
     try:
         out = _check_output(args.output, ".npz", "-o")
         gt_path = _check_output(args.gt_bvh, ".bvh", "--gt-bvh")
+        if args.gt_rate is not None and not (gt_path is not None and 1.0 <= args.gt_rate <= 1000.0):
+            raise ValueError(f"--gt-rate {args.gt_rate:g}: needs --gt-bvh and a rate within 1..1000 Hz")
         preview = _check_output(args.preview, ".png", "--preview")
         if out is None and gt_path is None and preview is None:
             raise ValueError("nothing to write: give -o SESSION.npz, --gt-bvh GT.bvh and/or --preview PNG")
@@ -116,9 +121,18 @@ def cmd_simulate(argv: list[str]) -> int:
     if gt_path is not None:
         from model.bvh import write_bvh
 
-        write_bvh(gt_path, rig.gt, positions="all")
-        print(f"wrote {gt_path} (ground truth, {rig.n_clip_frames} frames at {rig.spec.rate_hz:g} Hz; "
-              f"frame k is session frame {rig.empty_frames} + k)")
+        if args.gt_rate is None:
+            write_bvh(gt_path, rig.gt, positions="all")
+            print(f"wrote {gt_path} (ground truth, {rig.n_clip_frames} frames at {rig.spec.rate_hz:g} Hz; "
+                  f"frame k is session frame {rig.empty_frames} + k)")
+        else:
+            from sim.session import ground_truth_at_rate
+
+            gt = ground_truth_at_rate(args.clip, rig.shape, rig.floor_y, args.gt_rate, rig.spec.rate_hz)
+            write_bvh(gt_path, gt, positions="all")
+            ratio = args.gt_rate / rig.spec.rate_hz
+            print(f"wrote {gt_path} (ground truth, {gt.n_frames} frames at {args.gt_rate:g} Hz; frame k is "
+                  f"session frame {rig.empty_frames} + k / {ratio:g})")
     if preview is not None:
         from sim.preview import render_preview
 

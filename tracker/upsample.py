@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -47,7 +47,7 @@ from scipy.special import erf
 
 from model.kinematics import fk_positions_quats_floats, fk_tree
 from model.pose import HIPS, PoseFrame
-from model.rotations import matrix_from_quat, quat_conj, quat_normalize
+from model.rotations import quat_conj, quat_normalize
 
 RATE_HZ = 60.0  # the display rate of the upsampled stream
 SENSOR_HZ = 20.0  # the rate the forecasters are made for
@@ -75,12 +75,31 @@ class KeyPose:
                    np.asarray(pose.offsets, dtype=np.float64), np.asarray(pose.contacts, dtype=np.float64))
 
 
+_L_INDEX = np.array([[3, 2, 1, 0], [2, 3, 0, 1], [1, 0, 3, 2], [0, 1, 2, 3]])
+_L_SIGN = np.array([[1.0, -1, 1, 1], [1, 1, -1, 1], [-1, 1, 1, 1], [-1, -1, -1, 1]])
+
+
 def left_matrices(q: np.ndarray) -> np.ndarray:
     """(..., 4, 4) matrices L with L @ p = q * p (xyzw), for (..., 4) q: the products of many
-    joints in one einsum (``qmul``)."""
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
-                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], -2)
+    joints in one einsum (``qmul``). Row x is (w, -z, y, x), y (z, w, -x, y), z (-y, x, w, z),
+    w (-x, -y, -z, w)."""
+    return q[..., _L_INDEX] * _L_SIGN
+
+
+# the rotation matrix of a unit quaternion is linear in its outer product q q^T (16 terms)
+_M_OF_OUTER = np.zeros((16, 9))
+for _row, _terms in enumerate((((5, -2), (10, -2)), ((1, 2), (11, -2)), ((2, 2), (7, 2)),
+                               ((1, 2), (11, 2)), ((0, -2), (10, -2)), ((6, 2), (3, -2)),
+                               ((2, 2), (7, -2)), ((6, 2), (3, 2)), ((0, -2), (5, -2)))):
+    for _k, _c in _terms:
+        _M_OF_OUTER[_k, _row] = _c
+_EYE_FLAT = np.eye(3).ravel()
+
+
+def rotation_matrices(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions -> (..., 3, 3) matrices (``matrix_from_quat``, in three calls)."""
+    outer = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
+    return (outer @ _M_OF_OUTER + _EYE_FLAT).reshape(q.shape[:-1] + (3, 3))
 
 
 def qmul(left: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -214,13 +233,14 @@ class ForecastConfig:
 
 
 def _headings(m_pelvis: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations about +y that face each pelvis' forward (+z) direction, from its
-    (..., 3, 3) rotation matrix."""
-    fwd = m_pelvis[..., :, 2]
-    yaw = np.arctan2(fwd[..., 0], fwd[..., 2])
+    """(B, 3, 3) rotations about +y that face each pelvis' forward (+z) direction, from its
+    (B, 3, 3) rotation matrix."""
+    fwd = m_pelvis[:, :, 2]
+    yaw = np.arctan2(fwd[:, 0], fwd[:, 2])
     c, s = np.cos(yaw), np.sin(yaw)
-    z, o = np.zeros_like(c), np.ones_like(c)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+    R = np.zeros((len(yaw), 3, 3))
+    R[:, 0, 0], R[:, 0, 2], R[:, 1, 1], R[:, 2, 0], R[:, 2, 2] = c, s, 1.0, -s, c
+    return R
 
 
 def forecast_features(times: np.ndarray, roots: np.ndarray, rotations: np.ndarray, cfg: ForecastConfig
@@ -231,7 +251,7 @@ def forecast_features(times: np.ndarray, roots: np.ndarray, rotations: np.ndarra
     (B, steps, 3) root displacements in its heading frame; and that frame R (B, 3, 3)."""
     B = times.shape[0]
     rot1 = rotations[:, -1, 1:]  # (B, J-1, 4)
-    m1 = matrix_from_quat(rot1)  # (B, J-1, 3, 3)
+    m1 = rotation_matrices(rot1)  # (B, J-1, 3, 3)
     R = _headings(m1[:, 0])  # (B, 3, 3) heading -> world
     inv1 = left_matrices(quat_conj(rot1))[:, None]  # (B, 1, J-1, 4, 4)
     deltas = log_map(qmul(inv1, rotations[:, :-1, 1:]))  # (B, P-1, J-1, 3)
@@ -549,5 +569,19 @@ def upsample_poses(upsampler: Upsampler, frames: Iterable[tuple[float, PoseFrame
     return out
 
 
-def config_dict(cfg: ForecastConfig) -> dict:
-    return asdict(cfg)
+def display_rate_poses(frames: Iterable[tuple[float, PoseFrame | None]], *, method: str | None = None,
+                       rate_hz: float = RATE_HZ) -> tuple[list[float], list[PoseFrame | None]]:
+    """A sequence's 60 Hz stream on its grid from the first pose: (step times, poses), with None
+    where the stream had nothing (past the forecast horizon without a frame). ``movin infer --rate``
+    and a recording's export at 60 Hz use it: the live stream's causal path."""
+    up = make_upsampler(method or DEFAULT_METHOD, rate_hz=rate_hz)
+    steps = upsample_poses(up, frames)
+    if not steps:
+        return [], []
+    n = steps[-1].step + 1
+    poses: list[PoseFrame | None] = [None] * n
+    for st in steps:
+        poses[st.step] = st.pose
+    anchor = up.anchor
+    assert anchor is not None
+    return [anchor + k / up.rate_hz - up.forecaster.delay_s for k in range(n)], poses
