@@ -33,6 +33,9 @@ def _common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", dest="data_dir", help="calibrations and recordings "
                         "(default $MOVIN_DATA_DIR or ~/.local/share/movin)")
     parser.add_argument("--vmc", metavar="HOST:PORT", help="also send the poses as VMC/OSC (port 39539 by default)")
+    parser.add_argument("--vmc-rate", dest="vmc_rate", type=int, choices=(20, 60),
+                        help="VMC frames a second: 20 (one per sensor frame, the default) or 60 (the upsampled "
+                        "display-rate stream, docs/vmc.md)")
     parser.add_argument("--log-level", dest="log_level", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--no-smoothing", dest="smoothing", action="store_const", const=False,
                         help="stream the model's raw poses (no One Euro filter before the IK)")

@@ -43,6 +43,7 @@ class Settings:
     data_dir: Path = dataclasses.field(default_factory=default_data_dir)
     token: str | None = None  # MOVIN_TOKEN: required by ingest, calibration writes, recordings
     vmc: str | None = None  # "HOST:PORT" for the VMC/OSC output (server.vmc)
+    vmc_rate: int = 20  # 20: one VMC frame per sensor frame; 60: the display-rate stream (server.display)
     # Ingest limits.
     max_message_bytes: int = 4 * 1024 * 1024  # one WebSocket message; larger closes with 1009
     max_points: int = 100_000  # per frame (= server.protocol.DEFAULT_MAX_POINTS, docs/protocol.md)
@@ -96,6 +97,8 @@ class Settings:
             raise ValueError("Settings: token is set but empty (unset MOVIN_TOKEN to disable auth)")
         if self.vmc is not None:
             parse_host_port(self.vmc, default_port=39539)
+        if self.vmc_rate not in (20, 60):
+            raise ValueError(f"Settings: vmc_rate must be 20 or 60, got {self.vmc_rate!r}")
 
     @property
     def calibration_dir(self) -> Path:

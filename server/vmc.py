@@ -43,6 +43,7 @@ from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotation
 from server.queues import DropQueue
 
 if TYPE_CHECKING:
+    from server.display import DisplayStreams
     from server.hub import FrameResult, Hub, Subscription
 
 log = logging.getLogger(__name__)
@@ -215,6 +216,8 @@ class VmcSender:
         self._thread = threading.Thread(target=self._run, name=f"vmc->{host}:{port}", daemon=True)
         self._handle: Subscription | None = None
         self._hub: Hub | None = None
+        self._display: DisplayStreams | None = None
+        self._display_key: int | None = None
         self.sent_frames = 0
         self.sent_datagrams = 0
         self.errors = 0  # sendto failures (receiver gone, network down): counted, never raised
@@ -239,10 +242,14 @@ class VmcSender:
 
     # --- life cycle ------------------------------------------------------------------------------
 
-    def start(self, hub: Hub | None = None) -> VmcSender:
-        """Start the sender thread; with ``hub``, also subscribe to it."""
+    def start(self, hub: Hub | None = None, display: DisplayStreams | None = None) -> VmcSender:
+        """Start the sender thread; with ``hub``, also subscribe to it (with ``display``, to the
+        display-rate streams of ``server.display`` instead: 60 frames a second)."""
         self._thread.start()
-        if hub is not None:
+        if display is not None:
+            self._display = display
+            self._display_key = display.subscribe(self.sensor, self)
+        elif hub is not None:
             self._hub = hub
             self._handle = hub.subscribe(self.sensor, self)
         log.info("vmc: sending %s to %s:%d", self.sensor or "the first sensor with a pose", self.host, self.port)
@@ -252,6 +259,9 @@ class VmcSender:
         if self._hub is not None and self._handle is not None:
             self._hub.unsubscribe(self._handle)
             self._handle = None
+        if self._display is not None and self._display_key is not None:
+            self._display.unsubscribe(self._display_key)
+            self._display_key = None
         self._mailbox.close()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
@@ -280,12 +290,14 @@ class VmcSender:
             self.sent_frames += 1
 
 
-def start_vmc(hub: Hub, target: str, *, sensor: str | None = None, ok_type: str = "f") -> VmcSender:
-    """``movin serve --vmc HOST:PORT``: a started sender subscribed to ``hub``."""
+def start_vmc(hub: Hub, target: str, *, sensor: str | None = None, ok_type: str = "f",
+              display: DisplayStreams | None = None) -> VmcSender:
+    """``movin serve --vmc HOST:PORT``: a started sender subscribed to ``hub`` (or, ``--vmc-rate
+    60``, to the display-rate streams)."""
     from server.settings import parse_host_port
 
     host, port = parse_host_port(target, default_port=DEFAULT_PORT)
-    return VmcSender(host, port, sensor=sensor, ok_type=ok_type).start(hub)
+    return VmcSender(host, port, sensor=sensor, ok_type=ok_type).start(hub, display)
 
 
 def install(app: Any, hub: Hub, settings: Any) -> VmcSender | None:
@@ -293,6 +305,11 @@ def install(app: Any, hub: Hub, settings: Any) -> VmcSender | None:
     target = getattr(settings, "vmc", None)
     if not target:
         return None
-    sender = start_vmc(hub, target)
+    display = None
+    if getattr(settings, "vmc_rate", 20) == 60:
+        display = getattr(getattr(app.state, "movin", None), "display", None)
+        if display is None:
+            raise RuntimeError("vmc_rate 60 needs the server's display-rate streams (server.display)")
+    sender = start_vmc(hub, target, display=display)
     app.state.vmc = sender
     return sender

@@ -299,3 +299,42 @@ if __name__ == "__main__":
         SAMPLE_JSON.write_text(json.dumps(messages, indent=1) + "\n")
         SAMPLE_BIN.write_bytes(b"".join(encode_binary(m) for m in messages))
         print(f"wrote {SAMPLE_JSON} and {SAMPLE_BIN}")
+
+
+def test_vmc_at_60_follows_the_display_rate_stream():
+    import socket
+
+    from server.vmc import VmcSender
+
+    hub = Hub()
+    est = FakeEstimator()
+    streams = DisplayStreams(hub, factory=lambda: make_upsampler("constant-velocity", est.skeleton.parents))
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(5.0)
+    sender = VmcSender("127.0.0.1", receiver.getsockname()[1])
+    offered: list = []
+    take = sender.offer
+    sender.offer = lambda item: (offered.append(item), take(item))  # type: ignore[method-assign]
+    sender.start(hub, streams)
+    try:
+        assert hub.subscribers() == 1  # the display streams, not the sender itself
+        stream = None
+        for k in range(3):
+            hub.publish(_result(k, 20.0 + k / 20, est))
+            stream = stream or streams.stream("s")
+            deadline = time.monotonic() + 5
+            while stream is not None and stream._inbox is not None and time.monotonic() < deadline:
+                time.sleep(0.001)
+        data, _ = receiver.recvfrom(2048)
+        assert data.startswith(b"#bundle")
+        deadline = time.monotonic() + 5
+        while len(offered) < 9 and time.monotonic() < deadline:  # frames 0-2's steps and the forecast after
+            time.sleep(0.01)
+    finally:
+        sender.close()
+        streams.close()
+        receiver.close()
+    times = [i.step.time for i in offered]
+    assert len(times) >= 9 and all(b > a for a, b in zip(times, times[1:]))
+    assert hub.subscribers() == 0

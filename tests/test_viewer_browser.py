@@ -365,3 +365,39 @@ def test_viewer_page_reconnects_and_reports(browser, tmp_path):
     finally:
         page.close()
         server.stop()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_viewer_draws_the_display_rate_stream_and_reports_pose_to_apply(browser, tmp_path):
+    """The page asks for ``?rate=60``, draws the skeleton from its joints (every display frame while
+    it streams) and tells the server its pose-to-apply, which /api/metrics then shows."""
+    server = LocalServer(tmp_path)
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        deadline = time.monotonic() + 30
+        while not httpx.get(f"{server.url}/api/sensors/demo").json().get("calibrated"):
+            assert time.monotonic() < deadline, "the in-process demo did not calibrate"
+            time.sleep(0.3)
+        page.goto(f"{server.url}/")
+        _wait(page, "window.movinViewer && window.movinViewer.stats.displayRate", 30, "no display-rate stream")
+        assert _stats(page)["streamRate"] == 60
+        _wait(page, "window.movinViewer.stats.poseToApplyMs !== null", 10, "no pose-to-apply measured")
+        _wait(page, "document.getElementById('figApply').textContent !== '—'", 5, "the panel shows no pose-to-apply")
+
+        def reports() -> float:
+            text = httpx.get(f"{server.url}/api/metrics").text
+            line = next((x for x in text.splitlines()
+                         if x.startswith('movin_stage_latency_seconds_count{sensor="demo",stage="apply"}')), None)
+            return 0.0 if line is None else float(line.split()[-1])
+
+        deadline = time.monotonic() + 10
+        while reports() < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert reports() >= 2, "the server counted no apply report from the page"
+        assert not errors, errors
+    finally:
+        page.close()
+        server.stop()

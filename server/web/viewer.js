@@ -1,6 +1,7 @@
 // MOVIN browser viewer: raw points, person, skeleton, floor, sensor field of view; calibration and
 // recording controls over the REST API. Feeds: WS /ws/points/{sensor} (binary MOVC, see
-// docs/viewer.md) and WS /ws/pose/{sensor}?format=json (docs/protocol.md).
+// docs/viewer.md) and WS /ws/pose/{sensor}?format=json&rate=60 (docs/protocol.md): the skeleton is
+// drawn at 60 fps from the display-rate stream's joints while it streams, else from the points feed.
 // Test hook: window.movinViewer.stats = {frames, points, fps, connected, ...}.
 
 import * as THREE from 'three';
@@ -18,12 +19,16 @@ const stats = {
   frames: 0, points: 0, fps: 0, connected: false, poses: 0, posesPerSecond: 0, person: 0,
   latencyMs: null, dropped: null, skipped: 0, sensor: null, state: null, calibrated: null,
   poseConnected: false, lastError: null, renders: 0,
+  displayRate: false, streamRate: null, poseToApplyMs: null, drawsPerSecond: 0,
 };
 window.movinViewer = { stats };
 
 let dirty = true, lastRender = 0; // render only when something changed
 let cameraFramed = false, lastSeq = null, lastFrameAt = 0, lastPoseAt = 0;
-const frameTimes = [], poseTimes = [], latencies = [];
+const frameTimes = [], poseTimes = [], latencies = [], drawTimes = [], applied = [];
+const DISPLAY_STALE_MS = 500; // the 60 Hz stream counts as live while its joints keep coming
+const REPORT_EVERY_MS = 500; // how often this page tells the server its pose-to-apply
+let lastDisplayAt = -1e9, pendingPose = null, lastReport = 0;
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
@@ -221,10 +226,44 @@ let lastContacts = [0, 0];
 function showPose(msg) {
   if (!skel || msg.rotations.length !== skel.parents.length) return;
   lastContacts = [msg.contacts[0] > 0.5, msg.contacts[1] > 0.5];
+  if (msg.joints && msg.joints.length === skel.parents.length) {
+    // a stamped stream: draw its joints at the next frame, and time it from the server's pose
+    lastDisplayAt = performance.now();
+    stats.displayRate = msg.rate >= 50;
+    stats.streamRate = msg.rate;
+    pendingPose = msg;
+    dirty = true;
+  }
+}
+
+function applyPendingPose() {
+  const msg = pendingPose;
+  pendingPose = null;
+  for (let j = 0; j < msg.joints.length; j++) {
+    const p = msg.joints[j];
+    (_v[j] = _v[j] || new THREE.Vector3()).set(p[0], p[1], p[2]);
+  }
+  drawSkeleton(_v.slice(0, msg.joints.length), lastContacts);
+  return msg;
+}
+
+// pose-to-apply: the server's wall clock (server_time.pose) to this frame's draw, same machine or
+// synchronised clocks; reported to the server twice a second (docs/protocol.md, Latency)
+function reportApplied(msg, now) {
+  if (!msg.server_time) return;
+  const ms = Date.now() - msg.server_time.pose * 1000;
+  if (!(ms >= 0 && ms < 10000)) return;
+  applied.push(ms);
+  if (applied.length > 60) applied.shift();
+  if (now - lastReport >= REPORT_EVERY_MS && poseFeed?.ws?.readyState === WebSocket.OPEN) {
+    poseFeed.ws.send(JSON.stringify({ type: 'applied', seq: msg.seq, pose_to_apply_ms: Math.round(ms * 1000) / 1000 }));
+    lastReport = now;
+  }
 }
 
 const _v = [];
 function drawServerJoints(flat) {
+  if (performance.now() - lastDisplayAt < DISPLAY_STALE_MS) return; // the 60 Hz stream draws
   for (let j = 0; j < flat.length / 3; j++) (_v[j] = _v[j] || new THREE.Vector3()).set(flat[3 * j], flat[3 * j + 1], flat[3 * j + 2]);
   drawSkeleton(_v.slice(0, flat.length / 3), lastContacts);
 }
@@ -332,7 +371,8 @@ function showPoints(buf) {
   dirty = true;
 }
 
-// --- render loop: only when something changed, at most ~30 fps ----------------------------------
+// --- render loop: only when something changed; at most ~30 fps, every display frame (60) while the
+// 60 Hz stream streams ------------------------------------------------------------------------------
 
 function resize() {
   const w = canvas.clientWidth, h = canvas.clientHeight;
@@ -346,11 +386,15 @@ function resize() {
 function loop(now) {
   requestAnimationFrame(loop);
   controls.update();
-  if (!dirty || now - lastRender < 30) return;
+  const live60 = now - lastDisplayAt < DISPLAY_STALE_MS;
+  if (!dirty || now - lastRender < (live60 ? 8 : 30)) return;
+  const shown = pendingPose ? applyPendingPose() : null;
   resize();
   if (skeletonGroup.visible && now - lastPoseAt > 1500) { skeletonGroup.visible = false; rings.forEach((r) => { r.visible = false; }); }
   renderer.render(scene, camera);
   stats.renders += 1;
+  drawTimes.push(now);
+  if (shown) reportApplied(shown, now);
   dirty = false;
   lastRender = now;
 }
@@ -423,7 +467,7 @@ function connectFeeds(sensor) {
       if (wasOpen) log('the point feed closed; reconnecting', 'error');
     },
   });
-  poseFeed = new Feed('pose', `${wsBase}/ws/pose/${encodeURIComponent(sensor)}?format=json`, {
+  poseFeed = new Feed('pose', `${wsBase}/ws/pose/${encodeURIComponent(sensor)}?format=json&rate=60`, {
     open: () => { stats.poseConnected = true; setBanner('pose', null); },
     message: (data) => {
       const msg = JSON.parse(data);
@@ -697,6 +741,9 @@ setInterval(() => {
   if (now - lastPoseAt > 2000) poseTimes.length = 0;
   stats.fps = rate(frameTimes, now);
   stats.posesPerSecond = rate(poseTimes, now);
+  stats.drawsPerSecond = rate(drawTimes, now);
+  if (now - lastDisplayAt > 2000) { applied.length = 0; stats.displayRate = false; }
+  stats.poseToApplyMs = median(applied);
   const lat = median(latencies);
   $('figFps').textContent = stats.connected ? stats.fps.toFixed(1) : '—';
   $('figPoints').textContent = stats.frames ? stats.points.toLocaleString() : '—';
@@ -705,6 +752,8 @@ setInterval(() => {
   $('figDropped').textContent = stats.dropped === null ? '—' : String(stats.dropped + stats.skipped);
   $('figDropped').title = `dropped by the server: ${stats.dropped ?? '—'}, skipped by this page: ${stats.skipped}`;
   $('figPoses').textContent = stats.poseConnected ? stats.posesPerSecond.toFixed(1) : '—';
+  $('figApply').textContent = stats.poseToApplyMs === null ? '—' : stats.poseToApplyMs.toFixed(1);
+  $('figDraws').textContent = stats.renders ? stats.drawsPerSecond.toFixed(0) : '—';
   if (recording) {
     const s = Math.floor((Date.now() - recording.startedAt) / 1000);
     $('recTime').textContent = `● ${String(Math.floor(s / 60)).padStart(2, '0')}:${String(s % 60).padStart(2, '0')}`;
