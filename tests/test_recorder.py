@@ -635,3 +635,23 @@ def test_the_sensor_profile_travels_in_the_recording(tmp_path):
     assert got.calibration["parameters"]["sensor_profile"] == {"name": "os1-64"}
     record(tmp_path / "plain.mcap", make_frames(3))
     assert "sensor_profile" not in read_recording(tmp_path / "plain.mcap").meta
+
+
+def test_bvh_export_at_60_is_the_display_rate_stream(tmp_path):
+    """A recording keeps its 20 Hz poses; its 60 Hz export is what a ?rate=60 client was shown
+    (tracker.upsample's causal path), on the 60 Hz grid from the first pose."""
+    from model.bvh import read_bvh
+    from tracker.upsample import display_rate_poses
+
+    frames = make_frames(20)
+    record(tmp_path / "r.mcap", frames)
+    rec = read_recording(tmp_path / "r.mcap")
+    assert len(rec.poses) == 19  # the 20 Hz poses, not 60 Hz ones
+    out = export_bvh(rec, tmp_path / "r60.bvh", fps=60.0, upsample=True)
+    m = read_bvh(out)
+    assert m.frame_time == pytest.approx(1 / 60, abs=1e-7) and m.n_frames == 3 * 19 + 3  # + the forecast tail
+    times, poses = display_rate_poses([(f.timestamp, f.pose) for f in frames if f.pose is not None])
+    assert len(poses) == m.n_frames and all(p is not None for p in poses)
+    motion = recording_motion(rec, fps=60.0, upsample=True)
+    for k in (0, 9, 30, 58):
+        np.testing.assert_allclose(motion.l_rotations[k], poses[k].rotations, atol=1e-9)
