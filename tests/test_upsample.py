@@ -46,7 +46,8 @@ def _pose(root, rotations) -> PoseFrame:
     root = np.asarray(root, dtype=np.float64)
     rot = quat_normalize(np.asarray(rotations, dtype=np.float64))
     l_trans = local_translations(root, rot, SK.offsets, root="origin")
-    return PoseFrame(root, rot, SK.offsets.copy(), np.array([1.0, 0.0]), forward_kinematics(SK.parents, l_trans, rot)[0])
+    positions = forward_kinematics(SK.parents, l_trans, rot)[0]
+    return PoseFrame(root, rot, SK.offsets.copy(), np.array([1.0, 0.0]), positions)
 
 
 def _motion(n: int, *, seed: int = 0, rate: float = 20.0, t0: float = 3.0) -> list[tuple[float, PoseFrame]]:
