@@ -320,6 +320,56 @@ def stamped_pose_message(pose: Mapping[str, Any], *, rate: float, predicted: boo
     return out
 
 
+def encode_stamped_binary(seq: int, timestamp: float, root_position: np.ndarray, rotations: np.ndarray,
+                          offsets: np.ndarray, contacts: np.ndarray, latency_ms: Mapping[str, float], *,
+                          rate: float, predicted: bool, corrected: bool, source_seq: int, source_timestamp: float,
+                          horizon_ms: float, server_time: Mapping[str, float]) -> bytes:
+    """The binary ``MOVP`` type 3 message straight from the arrays: the same bytes as
+    ``encode_binary(stamped_pose_message(pose_message(...), ...))`` without building the message
+    dict's canonical floats (the 60 Hz stream makes one a step). Checks what they check."""
+    rot = np.asarray(rotations, dtype=np.float64)
+    if rot.ndim != 2 or rot.shape[1] != 4 or not 1 <= rot.shape[0] <= MAX_JOINTS:
+        raise ProtocolError(f"rotations must have shape (J, 4) with 1 <= J <= {MAX_JOINTS}, got {rot.shape}")
+    n_joints = rot.shape[0]
+    parts = []
+    for values, shape, name in ((root_position, (3,), "root_position"), (rot, (n_joints, 4), "rotations"),
+                                (offsets, (n_joints, 3), "offsets"), (contacts, (2,), "contacts")):
+        arr = np.asarray(values, dtype=np.float64)
+        if arr.shape != shape:
+            raise ProtocolError(f"{name} must have shape {shape}, got {arr.shape}")
+        with np.errstate(over="ignore"):
+            f32 = arr.astype("<f4")
+        if not np.isfinite(f32).all():
+            bad = np.argwhere(~np.isfinite(f32))[0].tolist()
+            raise ProtocolError(f"{name} has a non-finite value at index {bad}: {float(f32[tuple(bad)])}")
+        parts.append(f32.reshape(-1))
+    if not (isinstance(seq, (int, np.integer)) and 0 <= int(seq) < 2**32):
+        raise ProtocolError(f"seq must be an integer in 0..2**32-1, got {seq!r}")
+    if not math.isfinite(timestamp):
+        raise ProtocolError(f"timestamp must be a finite number, got {timestamp!r}")
+    if not (isinstance(source_seq, (int, np.integer)) and 0 <= int(source_seq) < 2**32):
+        raise ProtocolError(f"source_seq must be an integer in 0..2**32-1, got {source_seq!r}")
+    if not (_is_number(rate) and math.isfinite(rate) and 0 < rate <= 1000):
+        raise ProtocolError(f"rate must be a number in (0, 1000], got {rate!r}")
+    times = []
+    for key in SERVER_TIMES:
+        value = server_time.get(key)
+        if value is None or not math.isfinite(float(value)):
+            raise ProtocolError(f"server_time[{key!r}] must be a finite number, got {value!r}")
+        times.append(float(value))
+    entries = []
+    for stage, ms in latency_ms.items():
+        name = stage.encode("utf-8")
+        if not 1 <= len(name) <= 255 or not math.isfinite(ms):
+            raise ProtocolError(f"latency stage {stage!r}: 1..255 UTF-8 bytes and a finite value, got {ms!r}")
+        entries.append(struct.pack("<B", len(name)) + name + struct.pack("<f", ms))
+    flags = (STAMP_PREDICTED if predicted else 0) | (STAMP_CORRECTED if corrected else 0)
+    payload = b"".join([
+        STAMP.pack(float(rate), flags, int(source_seq), float(source_timestamp), float(horizon_ms), *times),
+        POSE_FIXED.pack(int(seq), float(timestamp), n_joints, len(entries)), np.concatenate(parts).tobytes(), *entries])
+    return MESSAGE_HEADER.pack(POSE_MAGIC, PROTOCOL_VERSION, MSG_POSE_STAMPED, 0, len(payload)) + payload
+
+
 def encode_json(message: Mapping[str, Any]) -> str:
     """A skeleton or pose message as compact JSON text (what ``?format=json`` clients receive)."""
     return json.dumps(message, separators=(",", ":"), allow_nan=False, ensure_ascii=False)

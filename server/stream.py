@@ -36,7 +36,7 @@ from server.display import RATES, DisplayPose, wall_times
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.limits import ClientStalled, close_stalled, send_within
 from server.metrics import labels
-from server.protocol import encode_binary, encode_json, pose_message, stamped_pose_message
+from server.protocol import encode_binary, encode_json, encode_stamped_binary, pose_message, stamped_pose_message
 
 FORMATS = ("json", "binary")
 CLOSE_UNSUPPORTED = 1003
@@ -65,8 +65,9 @@ def result_message(result: FrameResult) -> dict:
                         pose.contacts, result.latency_ms)
 
 
-def stamped_message(item: FrameResult | DisplayPose) -> dict:
-    """The stamped message of a 20 Hz result or a 60 Hz step (``?rate=`` streams)."""
+def stamped_message(item: FrameResult | DisplayPose, *, joints: bool = True) -> dict:
+    """The stamped message of a 20 Hz result or a 60 Hz step (``?rate=`` streams); ``joints``
+    (the world positions, for the viewer) only JSON carries, so binary messages skip them."""
     if isinstance(item, DisplayPose):
         step, src = item.step, item.source
         latency = {**src.latency_ms, "upsample": item.upsample_ms}
@@ -76,13 +77,34 @@ def stamped_message(item: FrameResult | DisplayPose) -> dict:
             base, rate=item.rate_hz, predicted=step.predicted, corrected=step.corrected, source_seq=src.seq,
             source_timestamp=src.timestamp, horizon_ms=step.horizon_s * 1e3,
             server_time={"received": item.t_received, "pose": item.t_pose, "out": item.t_out},
-            joints=step.pose.positions)
+            joints=step.pose.positions if joints else None)
     t_received, t_pose = wall_times(item)
     assert item.pose is not None
     return stamped_pose_message(
         result_message(item), rate=20, predicted=False, corrected=True, source_seq=item.seq,
         source_timestamp=item.timestamp, horizon_ms=0.0,
-        server_time={"received": t_received, "pose": t_pose, "out": time.time()}, joints=item.pose.positions)
+        server_time={"received": t_received, "pose": t_pose, "out": time.time()},
+        joints=item.pose.positions if joints else None)
+
+
+def stamped_binary(item: FrameResult | DisplayPose) -> bytes:
+    """``encode_binary(stamped_message(item))``, straight from the arrays (``encode_stamped_binary``)."""
+    if isinstance(item, DisplayPose):
+        step, src = item.step, item.source
+        p = step.pose
+        return encode_stamped_binary(
+            item.seq, step.time, p.wire_root, p.rotations, p.offsets, p.contacts,
+            {**src.latency_ms, "upsample": item.upsample_ms}, rate=item.rate_hz, predicted=step.predicted,
+            corrected=step.corrected, source_seq=src.seq, source_timestamp=src.timestamp,
+            horizon_ms=step.horizon_s * 1e3,
+            server_time={"received": item.t_received, "pose": item.t_pose, "out": item.t_out})
+    assert item.pose is not None
+    t_received, t_pose = wall_times(item)
+    p = item.pose
+    return encode_stamped_binary(
+        item.seq, item.timestamp, p.wire_root, p.rotations, p.offsets, p.contacts, item.latency_ms, rate=20,
+        predicted=False, corrected=True, source_seq=item.seq, source_timestamp=item.timestamp, horizon_ms=0.0,
+        server_time={"received": t_received, "pose": t_pose, "out": time.time()})
 
 
 def encode(message: dict, fmt: str) -> str | bytes:
@@ -95,17 +117,22 @@ class EncodeCache:
     def __init__(self, size: int = 16) -> None:
         self._size = size
         self._items: OrderedDict[tuple[str, int, str, int | None], str | bytes] = OrderedDict()
-        self._messages: OrderedDict[tuple[str, int, int | None], dict] = OrderedDict()
+        self._messages: OrderedDict[tuple[str, int, int | None, bool], dict] = OrderedDict()
 
     def get(self, result: FrameResult | DisplayPose, fmt: str, rate: int | None = None) -> str | bytes:
         key = (result.sensor, result.seq, fmt, rate)
         payload = self._items.get(key)
+        if payload is None and rate is not None and fmt == "binary":
+            payload = self._items[key] = stamped_binary(result)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
         if payload is None:
-            mkey = (result.sensor, result.seq, rate)
+            with_joints = rate is not None and fmt == "json"
+            mkey = (result.sensor, result.seq, rate, with_joints)
             message = self._messages.get(mkey)
             if message is None:
                 message = self._messages[mkey] = result_message(result) if rate is None else \
-                    stamped_message(result)  # type: ignore[arg-type]
+                    stamped_message(result, joints=with_joints)  # type: ignore[arg-type]
                 while len(self._messages) > self._size:
                     self._messages.popitem(last=False)
             payload = self._items[key] = encode(message, fmt)

@@ -338,3 +338,31 @@ def test_vmc_at_60_follows_the_display_rate_stream():
     times = [i.step.time for i in offered]
     assert len(times) >= 9 and all(b > a for a, b in zip(times, times[1:]))
     assert hub.subscribers() == 0
+
+
+def test_the_binary_fast_path_writes_the_message_dicts_bytes():
+    """``encode_stamped_binary`` from the arrays == ``encode_binary`` of the message dict."""
+    from server.display import DisplayPose
+    from server.protocol import encode_stamped_binary
+    from server.stream import stamped_binary, stamped_message
+
+    for m in build_stamped_sample():
+        raw = encode_stamped_binary(
+            m["seq"], m["timestamp"], np.array(m["root_position"]), np.array(m["rotations"]), np.array(m["offsets"]),
+            np.array(m["contacts"]), m["latency_ms"], rate=m["rate"], predicted=m["predicted"],
+            corrected=m["corrected"], source_seq=m["source_seq"], source_timestamp=m["source_timestamp"],
+            horizon_ms=m["horizon_ms"], server_time=m["server_time"])
+        assert raw == encode_binary(m)
+    est = FakeEstimator()
+    up = make_upsampler("constant-velocity", est.skeleton.parents)
+    r0, r1 = _result(0, 1.0, est), _result(1, 1.05, est)
+    up.push(r0.timestamp, r0.pose)
+    up.next()
+    up.next()
+    up.next()
+    up.push(r1.timestamp, r1.pose)
+    item = DisplayPose("s", 3, up.next(), r1, 100.0, 100.01, 100.02, 0.25)
+    assert stamped_binary(item) == encode_binary(stamped_message(item, joints=False))
+    bad = DisplayPose("s", 3, item.step, r1, float("nan"), 1.0, 1.0, 0.1)
+    with pytest.raises(ProtocolError, match=r"server_time\['received'\]"):
+        stamped_binary(bad)
