@@ -484,6 +484,10 @@ def test_recording_api_round_trip(live, tmp_path):
         checked += 1
     assert checked >= 20 and rec.poses[0].seq > seq0
     assert httpx.get(f"{live.url}/api/recordings/{rid}.mcap").content[:8] == b"\x89MCAP0\r\n"
+    r60 = httpx.get(f"{live.url}/api/recordings/{rid}.bvh", params={"rate": 60})  # the display-rate stream
+    assert r60.status_code == 200 and "Frame Time: 0.01666667" in r60.text
+    assert (tmp_path / "recordings" / f"{rid}.60hz.bvh").is_file()
+    assert httpx.get(f"{live.url}/api/recordings/{rid}.bvh", params={"rate": 30}).status_code == 422
     assert httpx.get(f"{live.url}/api/recordings/nope.bvh").status_code == 404
     assert httpx.delete(f"{live.url}/api/recordings/{rid}").status_code == 204
     assert httpx.get(f"{live.url}/api/recordings").json() == []

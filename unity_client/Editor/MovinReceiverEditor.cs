@@ -30,6 +30,8 @@ namespace Movin.Client.Editor
                 EditorGUILayout.LabelField("Frames dropped", receiver.FramesDropped.ToString());
                 EditorGUILayout.LabelField("Rejected messages", receiver.MessagesRejected.ToString());
                 EditorGUILayout.LabelField("Pipeline latency", Ms(receiver.PipelineLatencyMs));
+                EditorGUILayout.LabelField("Playout delay", Ms((float)(receiver.EffectiveDelay * 1000.0)));
+                EditorGUILayout.LabelField("Pose to apply", Ms((float)receiver.PoseToApplyMs));
                 EditorGUILayout.LabelField("Frame interval", Ms((float)(receiver.FrameInterval * 1000.0)));
                 EditorGUILayout.LabelField("Last frame age", Ms((float)(receiver.LastPoseAge * 1000.0)));
                 var skeleton = receiver.Skeleton;
