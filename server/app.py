@@ -48,7 +48,7 @@ from server.recorder import RecordingError
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
 from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
-from tracker.upsample import DEFAULT_METHOD, make_upsampler
+from tracker.upsample import DEFAULT_METHOD, make_forecaster, make_upsampler
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,7 @@ class Server:
         self.calibrator.n_points = int(getattr(getattr(estimator, "cfg", None), "n_points", 256))
         self.hub.set_skeleton_message(skeleton_message(skel.names, skel.parents, skel.offsets,
                                                        tpose_rotations(skel), fps=20))
+        make_forecaster(DEFAULT_METHOD)  # the upsampler's weights load now, not when a 60 Hz client comes
 
     # --- sessions --------------------------------------------------------------------------------
 

@@ -39,6 +39,7 @@ import math
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Protocol
 
@@ -290,23 +291,12 @@ class LearnedForecaster(_History):
     delay_s = 0.0
 
     def __init__(self, checkpoint: str | Path | None = None) -> None:
-        import torch
-
         path = Path(checkpoint) if checkpoint is not None else WEIGHTS
         if not path.is_file():
             raise FileNotFoundError(f"no upsampler weights at {str(path)!r}")
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-        self.cfg = ForecastConfig(**ck["config"])
+        loaded = _load_forecast(str(path.resolve()), path.stat().st_mtime_ns)
+        self.cfg, self.net, self._layers, self.x_mean, self.x_std, self.y_std = loaded
         super().__init__(self.cfg.past)
-        self.net = build_forecast_net(self.cfg)
-        self.net.load_state_dict(ck["state_dict"])
-        self.net.eval()
-        # batch 1 runs faster as numpy matmuls than through torch's dispatch (the same float32 math)
-        self._layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
-                        for m in self.net if isinstance(m, torch.nn.Linear)]
-        self.x_mean = np.asarray(ck["x_mean"], dtype=np.float32)
-        self.x_std = np.asarray(ck["x_std"], dtype=np.float32)
-        self.y_std = np.asarray(ck["y_std"], dtype=np.float32)
         self._cached: tuple[np.ndarray, np.ndarray] | None = None  # (steps+1, J, 4), (steps+1, 3)
 
     def reset(self) -> None:
@@ -364,6 +354,24 @@ class LearnedForecaster(_History):
         if f < 1e-9:
             return roots[i], us[i]
         return roots[i] + f * (roots[i + 1] - roots[i]), us[i] + f * (us[i + 1] - us[i])
+
+
+@lru_cache(maxsize=4)
+def _load_forecast(path: str, mtime_ns: int) -> tuple:
+    """A checkpoint, read once per file version: every sensor's stream shares it (read-only), and a
+    new stream does not wait for torch to load it again."""
+    import torch
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = ForecastConfig(**ck["config"])
+    net = build_forecast_net(cfg)
+    net.load_state_dict(ck["state_dict"])
+    net.eval()
+    # batch 1 runs faster as numpy matmuls than through torch's dispatch (the same float32 math)
+    layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+              for m in net if isinstance(m, torch.nn.Linear)]
+    return (cfg, net, layers, np.asarray(ck["x_mean"], dtype=np.float32),
+            np.asarray(ck["x_std"], dtype=np.float32), np.asarray(ck["y_std"], dtype=np.float32))
 
 
 def make_forecaster(method: str, checkpoint: str | Path | None = None) -> Forecaster:
