@@ -19,13 +19,15 @@ forecast (``a`` = ``settle``): a critically damped return, so position and veloc
 with what was shown, and the offset is gone within a few steps.
 
 Forecasters (``Forecaster``) see only the frames pushed so far: ``observe(key)`` then
-``predict(horizon_s)`` for any horizon >= 0 after the newest frame. Three are here:
+``tangent(horizon_s)``, the root and each joint's rotation vector from the newest frame's rotation,
+at a horizon after the newest frame (the upsampler blends in that tangent space and turns it into
+rotations once a step). Three are here:
 
 - ``ConstantVelocity``: root and every local rotation continue at the velocity of the last two
   frames (rotations by the exponential map of the last frame-to-frame delta);
 - ``DelayedInterpolation``: no forecast, the stream runs one sensor frame late and interpolates
   between the last two frames (what a playout buffer does; ``delay_s`` says how late);
-- ``LearnedForecaster``: a small MLP (``ForecastNet``) that predicts the next six 60 Hz steps from
+- ``LearnedForecaster``: a small MLP (``build_forecast_net``, ``tracker/weights/``) that predicts the next six 60 Hz steps from
   the last four 20 Hz frames, as a correction of the constant-velocity forecast (it falls back to
   constant velocity while fewer than four evenly spaced frames are known).
 
@@ -284,7 +286,7 @@ def build_forecast_net(cfg: ForecastConfig):
 
 
 class LearnedForecaster(_History):
-    """The constant-velocity forecast corrected by ``ForecastNet`` (a checkpoint: config, weights,
+    """The constant-velocity forecast corrected by an MLP (``build_forecast_net``; a checkpoint: config, weights,
     normalisation statistics)."""
 
     name = "learned"
