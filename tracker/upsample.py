@@ -27,9 +27,10 @@ rotations once a step). Three are here:
   frames (rotations by the exponential map of the last frame-to-frame delta);
 - ``DelayedInterpolation``: no forecast, the stream runs one sensor frame late and interpolates
   between the last two frames (what a playout buffer does; ``delay_s`` says how late);
-- ``LearnedForecaster``: a small MLP (``build_forecast_net``, ``tracker/weights/``) that predicts the next six 60 Hz steps from
-  the last four 20 Hz frames, as a correction of the constant-velocity forecast (it falls back to
-  constant velocity while fewer than four evenly spaced frames are known).
+- ``LearnedForecaster``: a small MLP (``build_forecast_net``, weights in ``tracker/weights/``)
+  that predicts the next six 60 Hz steps from the last four 20 Hz frames, as a correction of the
+  constant-velocity forecast (it falls back to constant velocity while fewer than four evenly
+  spaced frames are known).
 
 The poses are ``model.pose.PoseFrame`` throughout (the same one every output takes); the upsampler
 does not depend on which estimator made them. One thread steps one ``Upsampler``.
@@ -286,8 +287,8 @@ def build_forecast_net(cfg: ForecastConfig):
 
 
 class LearnedForecaster(_History):
-    """The constant-velocity forecast corrected by an MLP (``build_forecast_net``; a checkpoint: config, weights,
-    normalisation statistics)."""
+    """The constant-velocity forecast corrected by an MLP (``build_forecast_net``), rebuilt from a
+    checkpoint alone (config, weights, normalisation statistics)."""
 
     name = "learned"
     delay_s = 0.0
