@@ -69,7 +69,8 @@ def prepare_clip(clip, *, seed: int, max_frames: int = 0, body: str = "original"
     segmenter = Segmenter(calibration)
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
     return {"segs": segs, "stamps": session.timestamps[n_empty:], "gt": gt, "R": T_clip_cal[:3, :3],
-            "t": T_clip_cal[:3, 3], "rate_hz": profile.rate_hz}
+            "t": T_clip_cal[:3, 3], "rate_hz": profile.rate_hz, "body": str(session["body"]),
+            "floor_y": float(session["floor_y"])}
 
 
 def run_rows(prepared: dict, estimators: dict) -> dict:
@@ -113,14 +114,18 @@ def run_rows(prepared: dict, estimators: dict) -> dict:
             l_trans = local_translations(root_w, rots, last.offsets, root="origin")
             pos[k] = forward_kinematics(sk.parents, l_trans, rots)[0]
             rot[k], root[k], contacts[k], offsets[k] = rots, root_w, last.contacts, last.offsets
-        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets}
-    return {"pred": out, "gt": prepared["gt"]}
+        out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets,
+                    "has_pose": np.array([p is not None for p in poses])}  # False: held from an earlier frame
+    # the session's clock, body and floor: what the 60 Hz ground truth needs (evaluation.upsample)
+    return {"pred": out, "gt": prepared["gt"], "timestamps": np.asarray(stamps, dtype=np.float64),
+            "body": prepared.get("body", ""), "floor_y": prepared.get("floor_y", float("nan")),
+            "rate_hz": prepared["rate_hz"]}
 
 
 def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 0, body: str = "original",
                   profile=None) -> dict:
     """Simulate one clip (`prepare_clip`), run every estimator through the live tracker (`run_rows`)
-    -> {"pred": {row: arrays}, "gt": arrays}."""
+    -> {"pred": {row: arrays}, "gt": arrays, "timestamps", "body", "floor_y", "rate_hz"}."""
     return run_rows(prepare_clip(clip, seed=seed, max_frames=max_frames, body=body, profile=profile), estimators)
 
 

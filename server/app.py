@@ -39,6 +39,7 @@ from calibration.calibrator import resolve_profile
 from calibration.errors import CalibrationError
 from server import ingest, storage, stream, validation
 from server.auth import authorize_websocket, require_token
+from server.display import DisplayStreams
 from server.errors import Conflict, Failed, InsufficientStorage, NotFound, storage_error
 from server.hub import Hub
 from server.limits import RequestGuard, body_limits
@@ -48,6 +49,7 @@ from server.recorder import RecordingError, describe_error
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import SENSOR_NAME, Settings, valid_sensor_name
 from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
+from tracker.upsample import DEFAULT_METHOD, make_forecaster, make_upsampler
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +76,9 @@ class Server:
 
         self.calibrator = Calibrator(settings.calibration_dir)
         self.encode_cache = stream.EncodeCache()
+        # the 60 Hz streams (server.display), on the skeleton of the loaded model
+        self.display = DisplayStreams(self.hub, factory=lambda: make_upsampler(
+            DEFAULT_METHOD, None if self.skeleton is None else self.skeleton.parents))
         self.started = time.time()
         self.on_startup: list[Callable[[], Any]] = []
         self.on_shutdown: list[Callable[[], Any]] = []
@@ -105,6 +110,7 @@ class Server:
         self.calibrator.n_points = int(getattr(getattr(estimator, "cfg", None), "n_points", 256))
         self.hub.set_skeleton_message(skeleton_message(skel.names, skel.parents, skel.offsets,
                                                        tpose_rotations(skel), fps=20))
+        make_forecaster(DEFAULT_METHOD)  # the upsampler's weights load now, not when a 60 Hz client comes
 
     # --- sessions --------------------------------------------------------------------------------
 
@@ -162,6 +168,7 @@ class Server:
             source.stop()
         for session in self.sessions_list():
             session.stop()
+        self.display.close()
 
     def idle_sessions(self, now: float | None = None) -> list[Session]:
         """Take out the sessions of departed sensors: no driver connected, no frame, no capture and
@@ -666,4 +673,10 @@ def _websockets(app: FastAPI, server: Server) -> None:
             await ingest.send_error(websocket, f"sensor name {sensor!r} does not match {SENSOR_NAME}")
             await websocket.close(code=1008)
             return
-        await stream.run_pose_stream(websocket, server, sensor, fmt)
+        try:
+            rate = stream.parse_rate(websocket.query_params.get("rate"))
+        except ValueError as e:
+            await ingest.send_error(websocket, str(e))
+            await websocket.close(code=1008)
+            return
+        await stream.run_pose_stream(websocket, server, sensor, fmt, rate)

@@ -43,7 +43,13 @@ MESSAGE_HEADER = struct.Struct("<4sHBBI")  # magic, version, message type, flags
 POSE_FIXED = struct.Struct("<IdHH")  # seq, timestamp s, joint count J, latency entry count K
 MSG_SKELETON = 1
 MSG_POSE = 2
-MESSAGE_TYPES = {MSG_SKELETON: "skeleton", MSG_POSE: "pose"}
+MSG_POSE_STAMPED = 3  # a pose with its rate, forecast flags and server times (``?rate=`` streams)
+MESSAGE_TYPES = {MSG_SKELETON: "skeleton", MSG_POSE: "pose", MSG_POSE_STAMPED: "pose (stamped)"}
+# rate, flags (bit 0 predicted, bit 1 corrected), source seq, source timestamp, horizon ms, and the
+# server's wall-clock seconds: source frame received, its pose ready, this message made
+STAMP = struct.Struct("<fBIdfddd")
+STAMP_PREDICTED, STAMP_CORRECTED = 1, 2
+SERVER_TIMES = ("received", "pose", "out")
 MAX_JOINTS = 1024  # a sanity bound for decoders; the Bandai skeleton has 22
 
 AXES = {"up": "+y", "forward": "+z", "handedness": "right"}
@@ -282,6 +288,88 @@ def pose_message(
     }
 
 
+def stamped_pose_message(pose: Mapping[str, Any], *, rate: float, predicted: bool, corrected: bool,
+                         source_seq: int, source_timestamp: float, horizon_ms: float,
+                         server_time: Mapping[str, float], joints: np.ndarray | None = None) -> dict:
+    """A ``pose_message`` with what a ``?rate=`` stream adds: its ``rate`` (Hz), whether the pose
+    is ``predicted`` (a forecast or a blend, not a frame's own pose) and the first made from a new
+    frame (``corrected``), the frame it was made from (``source_seq``, ``source_timestamp``, s),
+    how far past that frame it reaches (``horizon_ms``) and the server's wall-clock times (s) of
+    ``SERVER_TIMES``. ``joints`` (J, 3) world positions go to JSON only (the viewer draws them)."""
+    if not (_is_number(rate) and math.isfinite(rate) and 0 < rate <= 1000):
+        raise ProtocolError(f"rate must be a number in (0, 1000], got {rate!r}")
+    if not (isinstance(source_seq, (int, np.integer)) and 0 <= int(source_seq) < 2**32):
+        raise ProtocolError(f"source_seq must be an integer in 0..2**32-1, got {source_seq!r}")
+    if not math.isfinite(float(source_timestamp)):
+        raise ProtocolError(f"source_timestamp must be finite, got {source_timestamp!r}")
+    times = {}
+    for key in SERVER_TIMES:
+        value = server_time.get(key)
+        if value is None or not math.isfinite(float(value)):
+            raise ProtocolError(f"server_time[{key!r}] must be a finite number, got {value!r}")
+        times[key] = float(value)
+    out = dict(pose)
+    out.update({
+        "rate": int(rate) if float(rate).is_integer() else float(str(np.float32(rate))),
+        "predicted": bool(predicted), "corrected": bool(corrected), "source_seq": int(source_seq),
+        "source_timestamp": float(source_timestamp),
+        "horizon_ms": f32_values([horizon_ms], (1,), "horizon_ms")[0], "server_time": times,
+    })
+    if joints is not None:
+        out["joints"] = f32_values(joints, (len(out["rotations"]), 3), "joints")
+    return out
+
+
+def encode_stamped_binary(seq: int, timestamp: float, root_position: np.ndarray, rotations: np.ndarray,
+                          offsets: np.ndarray, contacts: np.ndarray, latency_ms: Mapping[str, float], *,
+                          rate: float, predicted: bool, corrected: bool, source_seq: int, source_timestamp: float,
+                          horizon_ms: float, server_time: Mapping[str, float]) -> bytes:
+    """The binary ``MOVP`` type 3 message straight from the arrays: the same bytes as
+    ``encode_binary(stamped_pose_message(pose_message(...), ...))`` without building the message
+    dict's canonical floats (the 60 Hz stream makes one a step). Checks what they check."""
+    rot = np.asarray(rotations, dtype=np.float64)
+    if rot.ndim != 2 or rot.shape[1] != 4 or not 1 <= rot.shape[0] <= MAX_JOINTS:
+        raise ProtocolError(f"rotations must have shape (J, 4) with 1 <= J <= {MAX_JOINTS}, got {rot.shape}")
+    n_joints = rot.shape[0]
+    parts = []
+    for values, shape, name in ((root_position, (3,), "root_position"), (rot, (n_joints, 4), "rotations"),
+                                (offsets, (n_joints, 3), "offsets"), (contacts, (2,), "contacts")):
+        arr = np.asarray(values, dtype=np.float64)
+        if arr.shape != shape:
+            raise ProtocolError(f"{name} must have shape {shape}, got {arr.shape}")
+        with np.errstate(over="ignore"):
+            f32 = arr.astype("<f4")
+        if not np.isfinite(f32).all():
+            bad = np.argwhere(~np.isfinite(f32))[0].tolist()
+            raise ProtocolError(f"{name} has a non-finite value at index {bad}: {float(f32[tuple(bad)])}")
+        parts.append(f32.reshape(-1))
+    if not (isinstance(seq, (int, np.integer)) and 0 <= int(seq) < 2**32):
+        raise ProtocolError(f"seq must be an integer in 0..2**32-1, got {seq!r}")
+    if not math.isfinite(timestamp):
+        raise ProtocolError(f"timestamp must be a finite number, got {timestamp!r}")
+    if not (isinstance(source_seq, (int, np.integer)) and 0 <= int(source_seq) < 2**32):
+        raise ProtocolError(f"source_seq must be an integer in 0..2**32-1, got {source_seq!r}")
+    if not (_is_number(rate) and math.isfinite(rate) and 0 < rate <= 1000):
+        raise ProtocolError(f"rate must be a number in (0, 1000], got {rate!r}")
+    times = []
+    for key in SERVER_TIMES:
+        value = server_time.get(key)
+        if value is None or not math.isfinite(float(value)):
+            raise ProtocolError(f"server_time[{key!r}] must be a finite number, got {value!r}")
+        times.append(float(value))
+    entries = []
+    for stage, ms in latency_ms.items():
+        name = stage.encode("utf-8")
+        if not 1 <= len(name) <= 255 or not math.isfinite(ms):
+            raise ProtocolError(f"latency stage {stage!r}: 1..255 UTF-8 bytes and a finite value, got {ms!r}")
+        entries.append(struct.pack("<B", len(name)) + name + struct.pack("<f", ms))
+    flags = (STAMP_PREDICTED if predicted else 0) | (STAMP_CORRECTED if corrected else 0)
+    payload = b"".join([
+        STAMP.pack(float(rate), flags, int(source_seq), float(source_timestamp), float(horizon_ms), *times),
+        POSE_FIXED.pack(int(seq), float(timestamp), n_joints, len(entries)), np.concatenate(parts).tobytes(), *entries])
+    return MESSAGE_HEADER.pack(POSE_MAGIC, PROTOCOL_VERSION, MSG_POSE_STAMPED, 0, len(payload)) + payload
+
+
 def encode_json(message: Mapping[str, Any]) -> str:
     """A skeleton or pose message as compact JSON text (what ``?format=json`` clients receive)."""
     return json.dumps(message, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
@@ -304,6 +392,13 @@ def encode_binary(message: Mapping[str, Any]) -> bytes:
     if kind == "skeleton":
         payload = encode_json(message).encode("utf-8")
         msg_type = MSG_SKELETON
+    elif kind == "pose" and "rate" in message:
+        flags = (STAMP_PREDICTED if message["predicted"] else 0) | (STAMP_CORRECTED if message["corrected"] else 0)
+        times = message["server_time"]
+        payload = STAMP.pack(float(message["rate"]), flags, int(message["source_seq"]),
+                             float(message["source_timestamp"]), float(message["horizon_ms"]),
+                             *(float(times[k]) for k in SERVER_TIMES)) + _encode_pose_payload(message)
+        msg_type = MSG_POSE_STAMPED
     elif kind == "pose":
         payload = _encode_pose_payload(message)
         msg_type = MSG_POSE
@@ -379,6 +474,19 @@ def _decode_one(view: memoryview, at: int) -> tuple[dict, int]:
             raise ProtocolError(f"skeleton payload is not UTF-8 JSON: {e}") from None
     elif msg_type == MSG_POSE:
         message = _decode_pose_payload(payload)
+    elif msg_type == MSG_POSE_STAMPED:
+        if len(payload) < STAMP.size:
+            raise ProtocolError(f"stamped pose payload of {len(payload)} bytes is shorter than its "
+                                f"{STAMP.size}-byte stamp")
+        rate, flags, source_seq, source_ts, horizon, *times = STAMP.unpack_from(payload)
+        if flags & ~(STAMP_PREDICTED | STAMP_CORRECTED):
+            raise ProtocolError(f"unknown stamp flags 0x{flags:02x}")
+        pose = _decode_pose_payload(payload[STAMP.size:])
+        message = {**pose, "rate": int(rate) if float(rate).is_integer() else float(str(np.float32(rate))),
+                   "predicted": bool(flags & STAMP_PREDICTED), "corrected": bool(flags & STAMP_CORRECTED),
+                   "source_seq": source_seq, "source_timestamp": source_ts,
+                   "horizon_ms": float(str(np.float32(horizon))),
+                   "server_time": dict(zip(SERVER_TIMES, times, strict=True))}
     else:
         raise ProtocolError(f"unknown message type {msg_type} (known: {MESSAGE_TYPES})")
     return message, start + length
