@@ -4,8 +4,9 @@ a training cache of shards with the paper's features and precomputed point group
 Splits (`model.splits`): by clip, by whole style and by whole kind of motion; only the clip
 split's training side is ever built for training (`train/`), its validation side into `val/`.
 The held-out styles and contents are never simulated here. Each training clip gives
-`--variations` sessions: the first as captured (on the clip's own body for every other clip),
-the others on random bodies (`sim.body.SHAPE_RANGES`), every second one mirrored left-right
+`--variations` sessions on skinned mesh bodies of the training draw (`sim.mesh_body`; `--body
+capsule`: the first as captured, on the clip's own body for every other clip, the others on
+random capsule bodies, `sim.body.SHAPE_RANGES`), every second one mirrored left-right
 (`model.augment.mirror_motion`) and half of them time-warped to 0.6-1.6 times the speed
 (`model.augment.time_warp`); sensor 1.5-6 m away at 0.5-2.5 m height. The cache is resumable:
 each (clip, variation) shard is written atomically and skipped when it exists.
@@ -147,16 +148,19 @@ def point_cache(sampled: np.ndarray, valid: np.ndarray, centroids: np.ndarray, c
 class Variation:
     """How one training session of a clip differs from the clip as captured."""
 
-    body: str = "original"  # "original" or "random"
+    body: str = "original"  # "original" or "random" (capsules), "mesh" (the training draw)
     mirror: bool = False
     speed: float = 1.0
 
     @classmethod
-    def draw(cls, clip: Path, v: int, rng: np.random.Generator) -> Variation:
+    def draw(cls, clip: Path, v: int, rng: np.random.Generator, bodies: str = "mesh") -> Variation:
+        """bodies "mesh": every session on a skinned body of the training draw (`sim.mesh_body`);
+        "capsule": the clip's own skeleton for v0 of every other clip, random capsule bodies otherwise."""
+        random_body = "mesh" if bodies == "mesh" else "random"
         if v == 0:  # as captured; every other clip on a random body
-            return cls("random" if hash_index(clip.name) % 2 else "original")
+            return cls(random_body if bodies == "mesh" or hash_index(clip.name) % 2 else "original")
         speed = float(rng.uniform(0.6, 1.6)) if rng.uniform() < 0.5 else 1.0
-        return cls("random", mirror=v % 2 == 1, speed=speed)
+        return cls(random_body, mirror=v % 2 == 1, speed=speed)
 
 
 def training_profile(name: str):
@@ -237,6 +241,9 @@ def cmd_dataset(argv: list[str]) -> int:
     ap.add_argument("--splits", default="train,val", help="sides of the clip split to build (train, val, test)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--part", default="0/1", help="i/n: build only every n-th session from the i-th (parallel runs)")
+    ap.add_argument("--body", choices=("mesh", "capsule"), default="mesh",
+                    help="mesh: skinned Anny bodies of the training draw (never the held-out phenotypes); "
+                         "capsule: the capsule bodies of sim.body (the clip's own skeleton and random ones)")
     ap.add_argument("--profiles", default="mlx",
                     help="sensor profiles (sim.profiles) the training sessions are drawn from, comma-separated, "
                          "or 'all'; each session's own draw (validation stays on the ML-X)")
@@ -268,7 +275,8 @@ def cmd_dataset(argv: list[str]) -> int:
             continue
         path.parent.mkdir(exist_ok=True)
         # Training sees many bodies, mirrored and time-warped motion (Variation); validation as captured.
-        var = Variation.draw(clip, v, np.random.default_rng(seed + 17)) if split == "train" else Variation()
+        var = (Variation.draw(clip, v, np.random.default_rng(seed + 17), args.body) if split == "train"
+               else Variation("mesh" if args.body == "mesh" else "original"))
         profile = profiles[int(np.random.default_rng(seed + 29).integers(len(profiles)))] if split == "train" else None
         try:
             seq = build_sequence(clip, seed, var.body, cfg, mirror=var.mirror, speed=var.speed, profile=profile)

@@ -32,7 +32,8 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     """Simulate one clip, run every estimator through the live tracker -> {"pred": {row: arrays}, "gt": arrays}.
 
     ``estimators``: {row: (estimator, use_ik, smoothing config or None)}. body: the performer
-    ("original": the clip's own; "random": drawn from the seed). profile: the simulated sensor
+    ("original": the clip's own; "random": capsules drawn from the seed; "mesh", "mesh-test": a
+    skinned body of the training draw or of the held-out phenotypes, from the seed). profile: the simulated sensor
     (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it, and `max_frames`
     counts 20 Hz frames (the same seconds at any rate).
     """
@@ -106,6 +107,15 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     return {"pred": out, "gt": gt}
 
 
+def resolve_body(body: str, split: str, own_clips: bool = False) -> str:
+    """`--body` -> the `simulate_session` body: auto/capsule and mesh pick per split (see --help)."""
+    if body in ("auto", "capsule"):
+        return "original" if own_clips or split == "clip" else "random"
+    if body == "mesh":
+        return "mesh" if own_clips or split == "clip" else "mesh-test"
+    return body
+
+
 def cmd_evaluate(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
     ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: --split's side of the shared data)")
@@ -113,8 +123,11 @@ def cmd_evaluate(argv: list[str]) -> int:
                     help="held-out clips, whole held-out styles, or whole held-out kinds of motion (model.splits)")
     ap.add_argument("--side", choices=("val", "test"), default="test",
                     help="choose checkpoints and settings on val; report test once")
-    ap.add_argument("--body", choices=("auto", "original", "random"), default="auto",
-                    help="performer's body: auto is the clip's own for --split clip, random bodies otherwise")
+    ap.add_argument("--body", choices=("auto", "capsule", "mesh", "original", "random", "mesh-test"), default="auto",
+                    help="performer's body: auto or capsule: capsules, the clip's own for --split clip, random "
+                         "ones otherwise; mesh: skinned Anny bodies, the held-out phenotypes (mesh-test) for "
+                         "--split style and content, the training draw for --split clip; original, random, "
+                         "mesh-test: that body for every split")
     ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
     ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
     ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
@@ -136,7 +149,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     from model.runtime import PoseEstimator
 
     clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
-    body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
+    body = resolve_body(args.body, args.split, bool(args.bvh))
     if args.max_clips and len(clips) > args.max_clips:  # evenly spaced over the sorted list: every content and style
         clips = [clips[i] for i in np.linspace(0, len(clips) - 1, args.max_clips).round().astype(int)]
     if not clips:

@@ -27,6 +27,7 @@ def bench_frame(
     method: str = "instanced",
     seed: int = 0,
     warmup: int = 10,
+    profile: str | None = None,
 ) -> dict:
     """Median, 99th percentile and mean ms per simulated frame over n frames, on one thread.
 
@@ -38,7 +39,7 @@ def bench_frame(
     o3d.utility.set_max_threads(1)
     try:
         t0 = time.perf_counter()
-        rig = Rig(clip or demo_clip_path(), seed=seed, distance=distance, body=body, method=method)
+        rig = Rig(clip or demo_clip_path(), seed=seed, distance=distance, body=body, method=method, profile=profile)
         setup_ms = (time.perf_counter() - t0) * 1000
         rng = np.random.default_rng(seed)
         F = rig.n_clip_frames
@@ -65,9 +66,11 @@ def bench_frame(
         "cpu_p99_ms": round(float(np.percentile(cpu_ms, 99)), 3),
         "setup_ms": round(setup_ms, 1),
         "threads": 1,
-        "method": method,
+        "method": getattr(rig.sensor, "method", method),
+        "profile": rig.profile.name,
+        "body": body,
         "distance_m": distance,
-        "beams": rig.spec.n_beams,
+        "beams": rig.profile.returns_per_frame,
         "body_triangles": int(len(rig.body.triangles)),
         "points_per_frame": float(np.median(points)),
         "foreground_per_frame": float(np.median(fg)),
@@ -80,8 +83,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--distance", type=float, default=3.0)
     ap.add_argument("--method", choices=("instanced", "rebuild"), default="instanced")
     ap.add_argument("--clip", default=None, help="a BVH clip (default: the bundled demo clip)")
+    ap.add_argument("--body", default="random",
+                    help="random (a capsule body), mesh (a skinned body) or any --body of movin simulate")
+    ap.add_argument("--compare", action="store_true",
+                    help="every sensor profile, capsule body against mesh body, in one run (one JSON line each)")
     args = ap.parse_args(argv)
-    print(json.dumps(bench_frame(args.n, clip=args.clip, distance=args.distance, method=args.method)))
+    if args.compare:
+        from sim.profiles import PROFILES
+
+        for name in PROFILES:
+            for body in ("random", "mesh"):
+                print(json.dumps(bench_frame(args.n, clip=args.clip, distance=args.distance, body=body,
+                                             profile=name)), flush=True)
+        return 0
+    print(json.dumps(bench_frame(args.n, clip=args.clip, distance=args.distance, method=args.method,
+                                 body=args.body)))
     return 0
 
 

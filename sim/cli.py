@@ -29,8 +29,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="everything random comes from it (default 0)")
     ap.add_argument("--empty-frames", type=int, default=0, metavar="N",
                     help="frames of the empty room before the clip starts (default 0)")
-    ap.add_argument("--body", default="original", choices=("original", "random"),
-                    help="original: the clip's skeleton; random: proportions drawn from the seed")
+    ap.add_argument("--body", default="original", type=_body_arg, metavar="BODY",
+                    help="original: capsules on the clip's skeleton; random: capsules, proportions from the "
+                         "seed; mesh: a skinned Anny body drawn from the seed (training draw); mesh-test: one "
+                         "of the held-out phenotypes; mesh:height=0.6,weight=0.7,clothing=skirt,... (or "
+                         "stature=1.62 in metres, age_years=30): explicit values (docs/simulator.md)")
     ap.add_argument("--sensor-height", type=float, default=1.0, metavar="M",
                     help="sensor height above the floor, metres (default 1.0)")
     ap.add_argument("--distance", type=float, default=3.0, metavar="M",
@@ -54,6 +57,21 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--preview-frame", type=int, default=None, metavar="K",
                     help="session frame to draw (counting empty frames); default: the clip's middle frame")
     return ap
+
+
+def _body_arg(text: str) -> str:
+    if text in ("original", "random", "mesh", "mesh-test"):
+        return text
+    if text.startswith("mesh:"):
+        from sim.mesh_body import Phenotype
+
+        try:
+            Phenotype.parse(text[5:])
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return text
+    raise argparse.ArgumentTypeError(
+        f"{text[:80]!r}: expected original, random, mesh, mesh-test or mesh:name=value,...")
 
 
 def _check_output(path: str | None, suffix: str, option: str) -> Path | None:
@@ -105,6 +123,10 @@ def cmd_simulate(argv: list[str]) -> int:
     fg[counts == 0] = 0
     clip = slice(rig.empty_frames, None)
     m = rig.placement.mount
+    if getattr(rig.body, "deforms", False):
+        bones = rig.body.bone_lengths()
+        print(f"mesh body: {rig.shape.to_json()}; {rig.body.n_vertices} vertices, {len(rig.body.triangles)} "
+              f"triangles; thigh {bones[15]:.3f} m, shin {bones[16]:.3f} m, upper arm {bones[8]:.3f} m")
     print(f"simulated {rig.n_frames} frames ({rig.empty_frames} empty + {rig.n_clip_frames} of the clip, "
           f"{rig.spec.rate_hz:g} Hz) of {rig.profile.name}: {counts.mean():.0f} returns a frame, "
           f"{np.median(fg[clip]) if rig.n_clip_frames else 0:.0f} on the performer (median); sensor "
@@ -122,7 +144,10 @@ def cmd_simulate(argv: list[str]) -> int:
     if preview is not None:
         from sim.preview import render_preview
 
-        render_preview(session, frame, preview)
+        mesh = None
+        if getattr(rig.body, "deforms", False) and frame >= rig.empty_frames:
+            mesh = (rig.body_vertices(frame - rig.empty_frames), rig.body.triangles)
+        render_preview(session, frame, preview, mesh=mesh)
         print(f"wrote {preview} (frame {frame})")
     return 0
 

@@ -112,6 +112,26 @@ def _scene(vertices: np.ndarray, triangles: np.ndarray, nthreads: int = 1):
     return scene
 
 
+def facing_triangles(g_vertices: np.ndarray, triangles: np.ndarray, origin: np.ndarray,
+                     two_sided: np.ndarray | None = None) -> np.ndarray:
+    """The triangles (K, 3) of an outward-oriented surface that face a viewpoint, plus the
+    `two_sided` ones (T,) bool (open cloth, seen from both sides).
+
+    A ray from `origin` first meets a closed outward surface on a triangle facing it, so casting
+    against these alone gives the same first hits; Open3D builds its BVH at the first cast, in
+    time linear in the triangles, so halving them halves the largest cost of a skinned frame.
+    Whether a triangle faces the origin is the same at every point of its plane: (v0 - o) . n < 0."""
+    x, y, z = (np.ascontiguousarray(g_vertices[:, k] - origin[k]) for k in range(3))
+    i, j, k = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    xa, ya, za, xb, yb, zb, xc, yc, zc = x[i], y[i], z[i], x[j], y[j], z[j], x[k], y[k], z[k]
+    # (a - o) . ((b - a) x (c - a)) is the triple product of a - o, b - o, c - o
+    det = xa * (yb * zc - zb * yc) - ya * (xb * zc - zb * xc) + za * (xb * yc - yb * xc)
+    front = det < 0
+    if two_sided is not None:
+        front |= two_sided
+    return triangles[front]
+
+
 def _t_hit(scene, rays: np.ndarray, nthreads: int) -> np.ndarray:
     """First-hit distance per ray (float32, inf: none), copied out of Open3D's memory.
 
@@ -160,7 +180,9 @@ class VirtualLidarSensor:
     """A mounted sensor in a static room; `scan(pose, rng)` gives one frame.
 
     spec: the beam grid; mount: the pose; room_mesh: (vertices (V, 3), triangles (T, 3)) world, or
-    None; body: the performer's `BodyMesh` (None: the room only).
+    None; body: the performer's `BodyMesh` (rigid parts) or `sim.mesh_body.MeshBody` (a skinned
+    mesh: always cast by "rebuild", against its triangles that face the sensor), or None (the
+    room only).
 
     method "instanced" (default, fastest): every body part is rigid in its bone's frame, so the
     parts sit once in a static scene, each at its own far-apart place, and each frame casts the
@@ -205,7 +227,10 @@ class VirtualLidarSensor:
         if body is not None:
             self._body_tris = np.ascontiguousarray(body.triangles, dtype=np.uint32)
             self._far = spec.max_range + 2.0
-            self._part_shift, self._instanced = _instanced_scene(body, self._far, nthreads)
+            if getattr(body, "deforms", False):  # a skinned mesh has no rigid parts to instance
+                self.method = "rebuild"
+            else:
+                self._part_shift, self._instanced = _instanced_scene(body, self._far, nthreads)
 
     # -- angular boxes -------------------------------------------------------------------------
 
@@ -258,7 +283,10 @@ class VirtualLidarSensor:
         beams = self.body_beams(g_vertices)
         if not len(beams):
             return beams, np.zeros(0, dtype=np.float32)
-        scene = _scene(g_vertices, self._body_tris, self.nthreads)
+        tris = self._body_tris
+        if getattr(self.body, "deforms", False):
+            tris = facing_triangles(g_vertices, tris, self.origin, self.body.two_sided)
+        scene = _scene(g_vertices, tris, self.nthreads)
         return beams, _t_hit(scene, self._rays[beams], self.nthreads)
 
     def _body_instanced(self, g_positions, g_rotm, g_vertices) -> tuple[np.ndarray, np.ndarray]:
@@ -354,7 +382,10 @@ class ProfileLidarSensor:
         self._fixed = None if profile.time_varying else self._rays_of(0)
         if body is not None:
             self._far = min(profile.max_range, 30.0) + 2.0  # a body farther than 30 m is not seen
-            self._part_shift, self._instanced = _instanced_scene(body, self._far, nthreads)
+            if getattr(body, "deforms", False):
+                self._body_tris = np.ascontiguousarray(body.triangles, dtype=np.uint32)
+            else:
+                self._part_shift, self._instanced = _instanced_scene(body, self._far, nthreads)
 
     def _rays_of(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s_dirs (N, 3) float32, g_dirs (N, 3) float64, room range (N,) float32) of a frame."""
@@ -373,6 +404,8 @@ class ProfileLidarSensor:
         """(rays (M,) that hit the body, their range (M,)) for world ray directions (N, 3)."""
         body = self.body
         g_vertices = body.pose(g_positions, g_rotm)  # (V, 3)
+        if getattr(body, "deforms", False):
+            return self._skinned_hits(g_dirs, g_vertices)
         starts = body.part_vertices[:-1]
         lo, hi = np.minimum.reduceat(g_vertices, starts), np.maximum.reduceat(g_vertices, starts)
         centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo, axis=1)  # (P, 3), (P,)
@@ -411,6 +444,28 @@ class ProfileLidarSensor:
         np.minimum.at(t_beam, beams, t)
         hit = np.flatnonzero(np.isfinite(t_beam))
         return hit, t_beam[hit]
+
+    def _skinned_hits(self, g_dirs: np.ndarray, g_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_body_hits` for a skinned mesh: the rays in the whole body's cone, cast against a
+        scene of this frame's posed mesh."""
+        lo, hi = g_vertices.min(axis=0), g_vertices.max(axis=0)
+        c, r = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+        d = float(np.linalg.norm(c - self.origin))
+        if d - r > self._far - 1.0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
+        if d > r + 1e-3:
+            cos_lim = np.cos(min(np.arcsin(r / d) + self.CONE_MARGIN, np.pi))
+            cand = np.flatnonzero(g_dirs @ ((c - self.origin) / d) >= cos_lim)
+        else:
+            cand = np.arange(len(g_dirs))
+        if not len(cand):
+            return cand, np.zeros(0, dtype=np.float32)
+        scene = _scene(g_vertices, facing_triangles(g_vertices, self._body_tris, self.origin, self.body.two_sided),
+                       self.nthreads)
+        rays = np.concatenate([np.broadcast_to(self.origin, (len(cand), 3)), g_dirs[cand]], axis=1)
+        t = _t_hit(scene, rays, self.nthreads)
+        hit = np.isfinite(t)
+        return cand[hit], t[hit]
 
     def true_ranges(self, pose, frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free first-hit range per ray (N,) float32 (inf: none) and body-hit flag (N,)."""

@@ -24,8 +24,11 @@ def _plot_xyz(p: np.ndarray) -> np.ndarray:
     return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
 
 
-def render_preview(session: dict, frame: int, path: str | Path, *, max_background: int = 6000) -> Path:
-    """Draw session frame `frame` (0-based, counting the empty frames) to a PNG at `path`."""
+def render_preview(session: dict, frame: int, path: str | Path, *, max_background: int = 6000,
+                   mesh: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
+    """Draw session frame `frame` (0-based, counting the empty frames) to a PNG at `path`.
+
+    mesh: the posed body (world vertices (V, 3), triangles (T, 3)) to draw under the points."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -66,6 +69,10 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
     near = np.linalg.norm(g_pts[bg][:, [0, 2]] - centre[[0, 2]], axis=1) < 3.5
     P = _plot_xyz(g_pts[bg[near]])
     ax.scatter(P[:, 0], P[:, 1], P[:, 2], s=1, c="0.6", depthshade=False, label="background")
+    if mesh is not None:
+        Vm = _plot_xyz(mesh[0])
+        ax.plot_trisurf(Vm[:, 0], Vm[:, 1], Vm[:, 2], triangles=mesh[1], color="wheat", alpha=0.35,
+                        linewidth=0, shade=True)
     P = _plot_xyz(g_pts[fg])
     ax.scatter(P[:, 0], P[:, 1], P[:, 2], s=4, c="red", depthshade=False, label=f"performer ({len(P)})")
     if has_body:
@@ -131,14 +138,23 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
         _range_image(fig, ri, spec, s_pts, fg, beams)
     else:
         _pattern_image(fig, ri, profile, s_pts, fg)
-    body = json.loads(str(session["body"]))
-    fig.suptitle(f"simulated {profile.name} session (body: "
-                 f"{'original' if all(v == 1.0 for v in body.values()) else 'random'})")
+    fig.suptitle(f"simulated {profile.name} session (body: {body_label(json.loads(str(session['body'])))})")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def body_label(body: dict) -> str:
+    """A short description of a session file's `body`."""
+    if body.get("kind") == "mesh":
+        from sim.mesh_body import age_years
+
+        return (f"mesh, {body.get('stature', float('nan')):.2f} m, {'female' if body['gender'] > 0.5 else 'male'}, "
+                f"{age_years(body['age']):.0f} y, weight {body['weight']:.2f}, muscle {body['muscle']:.2f}, "
+                f"{body['clothing']}")
+    return "original" if all(v == 1.0 for v in body.values()) else "random"
 
 
 def _pattern_image(fig, ax, profile, s_pts: np.ndarray, fg: np.ndarray) -> None:

@@ -21,6 +21,7 @@ from model.sensor import SensorSpec
 from model.skeleton import BANDAI_JOINTS
 from sim.body import BodyMesh, BodyShape, body_motion, build_body, estimate_floor, reference_pose
 from sim.lidar import LidarNoise, Mount, Scan, make_sensor
+from sim.mesh_body import MeshBody, Phenotype, body_from_spec, build_mesh_body, mesh_body_motion
 from sim.profiles import SensorProfile, get_profile, grid_profile
 from sim.room import Room, floor_only, random_room
 from sim.session_file import SessionFile
@@ -166,7 +167,7 @@ class Rig:
         *,
         seed: int = 0,
         empty_frames: int = 0,
-        body: str | BodyShape = "original",
+        body: str | BodyShape | Phenotype = "original",
         sensor_height: float = 1.0,
         distance: float = 3.0,
         heading_deg: float | None = None,
@@ -205,24 +206,34 @@ class Rig:
         self.rng = np.random.default_rng(seed)
         rng = self.rng
         self.motion = load_motion(motion, spec.rate_hz)
-        if isinstance(body, BodyShape):
+        mesh = isinstance(body, Phenotype) or (isinstance(body, str) and (body in ("mesh", "mesh-test")
+                                                                          or body.startswith("mesh:")))
+        if isinstance(body, (BodyShape, Phenotype)):
             shape = body
+        elif mesh:
+            shape = body_from_spec(body, rng)
         elif body == "original":
             shape = BodyShape()
         elif body == "random":
             shape = BodyShape.random(rng)
         else:
-            raise ValueError(f"body must be 'original', 'random' or a BodyShape, got {body!r}")
+            raise ValueError(f"body must be 'original', 'random', 'mesh', 'mesh-test', 'mesh:name=value,...', "
+                             f"a BodyShape or a Phenotype, got {str(body)[:80]!r}")
         self.shape = shape
         self.floor_y = estimate_floor(self.motion) if floor_y is None else float(floor_y)
-        self.gt = body_motion(self.motion, shape, floor_y=self.floor_y)
+        if mesh:
+            self.body: BodyMesh | MeshBody = build_mesh_body(shape)
+            self.gt = mesh_body_motion(self.motion, self.body, floor_y=self.floor_y)
+            self.rest_heights = self.body.standing_heights.copy()
+        else:
+            self.gt = body_motion(self.motion, shape, floor_y=self.floor_y)
+            self.body = build_body(self.motion.skeleton, shape)
+            ref = reference_pose(self.motion.skeleton, shape)
+            self.rest_heights = ref.g_positions[:, 1].copy()  # (J,) standing joint heights on this body
         g_pos, g_rot = self.gt.fk()
         self.g_positions = g_pos  # (F, J, 3)
         self.g_rotations = g_rot  # (F, J, 4)
         self.g_rotm = matrix_from_quat(g_rot)  # (F, J, 3, 3)
-        self.body: BodyMesh = build_body(self.motion.skeleton, shape)
-        ref = reference_pose(self.motion.skeleton, shape)
-        self.rest_heights = ref.g_positions[:, 1].copy()  # (J,) standing joint heights on this body
         F = self.motion.n_frames
         sample = np.unique(np.linspace(0, F - 1, min(F, 12)).astype(int))
         tops = [self.body.pose(g_pos[f], self.g_rotm[f])[:, 1].max() for f in sample]
@@ -317,7 +328,7 @@ def simulate_session(
     *,
     seed: int = 0,
     empty_frames: int = 0,
-    body: str | BodyShape = "original",
+    body: str | BodyShape | Phenotype = "original",
     sensor_height: float = 1.0,
     distance: float = 3.0,
     heading_deg: float | None = None,
@@ -336,7 +347,10 @@ def simulate_session(
     """Simulate a whole session; returns the arrays of a session file (see docs/session-format.md).
 
     motion: a Motion (resampled to the sensor rate if needed) or a BVH path. body: "original"
-    (the clip's skeleton), "random" (drawn from the seed) or a BodyShape. heading_deg None: drawn
+    (the clip's skeleton), "random" (drawn from the seed) or a BodyShape: capsule bodies
+    (`sim.body`); "mesh" (a phenotype of the training draw, from the seed), "mesh-test" (one of
+    the held-out region), "mesh:name=value,..." or a Phenotype: skinned Anny bodies
+    (`sim.mesh_body`). heading_deg None: drawn
     from the seed. room: "random" (from the seed), "floor" (a floor only), "none" or a Room.
     Everything random comes from `seed`, so a session is reproducible. profile: a sensor profile
     name (`sim.profiles.PROFILES`) or profile; default the ML-X grid (`spec`). noise_std, dropout
