@@ -204,3 +204,51 @@ def _range_image(fig, ri, spec: SensorSpec, s_pts: np.ndarray, fg: np.ndarray, b
     ri.set_title(f"range image {spec.rows} x {spec.cols} beams (the performer's beams outlined red)", fontsize=9)
     fig.colorbar(im, ax=ri, label="range (m)", fraction=0.02)
 
+
+
+def render_body_gallery(rigs: list, frames: list[int], path: str | Path, *, cols: int = 3, dpi: int = 70) -> Path:
+    """Several simulated performers side by side, each at one clip frame: its posed mesh (or capsule
+    parts), the sensor's returns on it (red) and the ground-truth skeleton (blue), seen from
+    beside the sensor. rigs: `sim.session.Rig`s; frames: a clip frame of each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = (len(rigs) + cols - 1) // cols
+    fig = plt.figure(figsize=(3.2 * cols, 4.2 * rows))
+    parents = bandai_skeleton().parents
+    for i, (rig, k) in enumerate(zip(rigs, frames, strict=True)):
+        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
+        ax.computed_zorder = False  # points and skeleton drawn over the surface
+        V = rig.body_vertices(k)
+        T = rig.placement.mount.T_world_sensor()
+        scan = rig.scan_clip_frame(k, np.random.default_rng(i), rig.empty_frames + k)
+        g = scan.points[scan.foreground].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        Vm, P, J = _plot_xyz(V), _plot_xyz(g), _plot_xyz(rig.g_positions[k])
+        ax.plot_trisurf(Vm[:, 0], Vm[:, 1], Vm[:, 2], triangles=rig.body.triangles, color="tan", alpha=0.5,
+                        linewidth=0, shade=True)
+        ax.scatter(P[:, 0], P[:, 1], P[:, 2], s=1.5, c="red", depthshade=False)
+        for j, p in enumerate(parents):
+            if p > 0:
+                ax.plot(*zip(J[p], J[j]), c="blue", lw=1.5)
+        c = J[1]
+        r = 0.5
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(rig.floor_y - 0.02, rig.floor_y - 0.02 + 2 * r * 2.1)
+        ax.set_proj_type("ortho")
+        ax.set_box_aspect((1, 1, 2.1), zoom=1.12)
+        to_sensor = _plot_xyz(T[:3, 3]) - c
+        ax.view_init(elev=8, azim=float(np.degrees(np.arctan2(to_sensor[1], to_sensor[0]))) + 20)
+        ax.set_axis_off()
+        body = json.loads(rig.shape.to_json())
+        label = body_label(body) if body.get("kind") == "mesh" else "capsules"
+        ax.set_title(label.replace("mesh, ", "").replace(", weight", "\nweight"), fontsize=7)
+        ax.text2D(0.02, 0.02, f"{int(scan.foreground.sum())} returns", transform=ax.transAxes, fontsize=7)
+    fig.suptitle(f"{rigs[0].profile.name} returns (red) on drawn bodies, ground-truth skeleton (blue)", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
