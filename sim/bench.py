@@ -66,7 +66,7 @@ def bench_frame(
         "cpu_p99_ms": round(float(np.percentile(cpu_ms, 99)), 3),
         "setup_ms": round(setup_ms, 1),
         "threads": 1,
-        "method": getattr(rig.sensor, "method", method),
+        "method": "rebuild" if getattr(rig.body, "deforms", False) else method,
         "profile": rig.profile.name,
         "body": body,
         "distance_m": distance,
