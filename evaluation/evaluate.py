@@ -83,7 +83,10 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
         config = rest[0] if rest else None
         config = None if config is None else dataclasses.replace(config, rate_hz=profile.rate_hz)
         scale = rest[1] if len(rest) > 1 else True
+        calibrate = rest[2] if len(rest) > 2 else None
         tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False, body_scale=scale)
+        if calibrate:
+            tracker.body_scale.calibrate(performer_lengths(calibrate, session, segs, seed))
         # a new tracker resets the estimator first
         poses = [tracker.track(seg, timestamp=float(t)) for seg, t in zip(segs, stamps, strict=True)]
         F = len(poses)
@@ -105,6 +108,29 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
             rot[k], root[k], contacts[k], offsets[k] = rots, root_w, last.contacts, last.offsets
         out[row] = {"positions": pos, "rotations": rot, "root": root, "contacts": contacts, "offsets": offsets}
     return {"pred": out, "gt": gt}
+
+
+def performer_lengths(method: str, session, segs, seed: int) -> np.ndarray:
+    """Calibrated bone lengths (J,) of the session's performer: "apose" fits the body model to an
+    A-pose frame of the same (mesh) body (`sim.performer_fit`); "first-second" reads the stature
+    from the first 20 segmented frames' highest returns and takes the average build's skeleton."""
+    from sim.performer_fit import fit_apose, simulate_apose, stature_from_tops, stature_skeleton
+
+    if method == "first-second":
+        tops = [float(s.sampled[s.valid, 1].max()) for s in segs[:20] if s.valid.sum() >= 30]
+        if not tops:
+            raise ValueError("first-second calibration: no frame with 30 points on the performer")
+        return np.linalg.norm(stature_skeleton(stature_from_tops(tops)).offsets, axis=1)
+    if method == "apose":
+        from sim.mesh_body import Phenotype, build_mesh_body
+
+        body = json.loads(str(session["body"]))
+        if body.get("kind") != "mesh":
+            raise ValueError("an A-pose calibration needs a mesh body (--body mesh)")
+        mesh = build_mesh_body(Phenotype.from_dict(body))
+        pts, sensor = simulate_apose(mesh, np.random.default_rng(seed))
+        return np.linalg.norm(fit_apose(pts, sensor, seed=seed).skeleton.offsets, axis=1)
+    raise ValueError(f"unknown calibration {method!r}")
 
 
 def resolve_body(body: str, split: str, own_clips: bool = False) -> str:
@@ -137,6 +163,9 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--max-clips", type=int, default=0, help="at most N clips, evenly spaced over the split's list")
     ap.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames of each clip")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--calibrate", action="append", default=[], choices=("first-second", "apose"),
+                    help="extra rows with the performer's bone lengths calibrated (sim.performer_fit): from the "
+                         "take's first second, or from an A-pose fit (mesh bodies); repeatable")
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
@@ -163,6 +192,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     if smooth is not None:
         estimators["MOVIN (ours), no IK, no smoothing"] = (main, False, None)
     estimators["MOVIN (ours), no body scale"] = (main, True, smooth, False)
+    for method in args.calibrate:
+        estimators[f"MOVIN (ours), calibrated ({method})"] = (main, True, smooth, True, method)
     for item in args.ablation:
         name, _, ck = item.partition("=")
         estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)

@@ -55,10 +55,26 @@ class BodyScale:
         self._ratios = RunningMedian(int(window))
         self.scale = 1.0
 
+    lengths: np.ndarray | None = None  # (J,) calibrated bone lengths, m (see `calibrate`)
+
     def reset(self) -> None:
-        """A new person: forget the ratios seen."""
+        """The person was lost: forget the ratios seen (a calibration stays until `calibrate(None)`)."""
         self._ratios.clear()
         self.scale = 1.0
+
+    def calibrate(self, lengths: np.ndarray | None) -> None:
+        """Fix the performer's bone lengths (J,) metres (a performer calibration, e.g.
+        `sim.performer_fit`), or None to go back to the running scale. While set, every pose
+        streams with these lengths (`with_lengths`) instead of the scaled network skeleton."""
+        if lengths is None:
+            self.lengths = None
+            return
+        lengths = np.asarray(lengths, dtype=np.float64)
+        if lengths.shape != (self.skeleton.n_joints,) or not np.all(np.isfinite(lengths)) \
+                or np.any(lengths[2:] <= 0) or np.any(lengths[2:] > 1.0):
+            raise ValueError(f"BodyScale.calibrate: need {self.skeleton.n_joints} finite bone lengths in (0, 1] m "
+                             f"(root and pelvis entries ignored), got shape {lengths.shape}")
+        self.lengths = lengths.copy()
 
     def observe(self, pose: PoseFrame, sampled: np.ndarray, valid: np.ndarray) -> float:
         """Update the running scale with one frame's cloud (sampled (N, 3) world, valid (N,)); the scale."""
@@ -78,6 +94,8 @@ class BodyScale:
     def apply(self, pose: PoseFrame, sampled: np.ndarray, valid: np.ndarray) -> PoseFrame:
         """The pose scaled by the running scale (observing this frame first); `pose` is untouched."""
         s = self.observe(pose, sampled, valid)
+        if self.lengths is not None:
+            return with_lengths(pose, self.lengths, self.skeleton)
         if s == 1.0:
             return pose
         return scale_pose(pose, s)
@@ -138,3 +156,28 @@ def scale_pose(pose: PoseFrame, s: float) -> PoseFrame:
     scaled = root_s + s * (positions - root)  # (J, 3): every joint below the pelvis, rigidly
     scaled[0] = positions[0]  # joint_Root keeps its place (the pose's root form decides it)
     return dataclasses.replace(pose, root_position=root_s, offsets=np.asarray(pose.offsets) * s, positions=scaled)
+
+
+_LEG_CHAINS = (("UpperLeg_L", "LowerLeg_L", "Foot_L"), ("UpperLeg_R", "LowerLeg_R", "Foot_R"))
+
+
+def with_lengths(pose: PoseFrame, lengths: np.ndarray, skeleton: Skeleton) -> PoseFrame:
+    """The pose on bones of the given lengths (J,): each offset keeps its direction, the pelvis
+    height scales by the ratio of the new legs (hip to ankle) to the old, about the floor, so the
+    feet stay on it; rotations and contacts untouched."""
+    from model.kinematics import forward_kinematics
+    from model.pose import local_translations
+
+    offsets = np.array(pose.offsets, dtype=np.float64)
+    norms = np.linalg.norm(offsets, axis=1)
+    new = offsets.copy()
+    bones = slice(2, None)
+    new[bones] = offsets[bones] / np.maximum(norms[bones, None], 1e-9) * np.asarray(lengths)[bones, None]
+    legs_old = np.mean([sum(norms[skeleton.index(n)] for n in chain[1:]) for chain in _LEG_CHAINS])
+    legs_new = np.mean([sum(lengths[skeleton.index(n)] for n in chain[1:]) for chain in _LEG_CHAINS])
+    root = np.array(pose.root_position, dtype=np.float64)
+    root[1] *= legs_new / max(legs_old, 1e-9)
+    rot = np.asarray(pose.rotations, dtype=np.float64)
+    positions, _ = forward_kinematics(skeleton.parents, local_translations(root, rot, new, root="origin"), rot)
+    positions[0] = np.asarray(pose.positions)[0]  # joint_Root keeps its place (the pose's root form decides it)
+    return dataclasses.replace(pose, root_position=root, offsets=new, positions=positions)

@@ -17,22 +17,10 @@ import json
 
 import numpy as np
 
-from model.sensor import SensorSpec
 from sim.assets import demo_clip_path
-from sim.lidar import LidarNoise, Mount, VirtualLidarSensor
 from sim.mesh_body import build_mesh_body, draw_phenotype, stature
-from sim.performer_fit import bone_length_error_pct, fit_apose, stature_skeleton
-from sim.room import floor_only
+from sim.performer_fit import bone_length_error_pct, fit_apose, simulate_apose, stature_skeleton
 from sim.session import Rig
-
-
-def apose_points(body, rng, distance=3.0, height=1.0):
-    mount = Mount((0.0, height, distance), yaw_deg=180.0, pitch_deg=-5.0)
-    sensor = VirtualLidarSensor(SensorSpec(), mount, floor_only((0.0, 0.0), 0.0).mesh(), body, LidarNoise(0.015, 0.01))
-    scan = sensor.scan(body.rest_pose(), rng)
-    T = mount.T_world_sensor()
-    g = scan.points[scan.foreground].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-    return g, np.asarray(mount.position)
 
 
 def first_second_top(phen, seed):
@@ -61,7 +49,7 @@ def main() -> int:
     for i in range(args.n):
         p = draw_phenotype(rng, "test")
         body = build_mesh_body(p)
-        pts, sensor = apose_points(body, rng)
+        pts, sensor = simulate_apose(body, rng)
         fit = fit_apose(pts, sensor, seed=i)
         top = first_second_top(p, 200 + i)
         rows.append({

@@ -110,6 +110,32 @@ def fit_apose(points: np.ndarray, sensor_position: np.ndarray, *, floor_y: float
                      float(np.sqrt(np.mean(d**2))), n_eval[0])
 
 
+# The highest return of a walking performer is this far below the top of the head (median over
+# the first second of the bundled walk, six bodies of the training draw, ML-X at 3 m:
+# scripts/measure_calibration.py prints it).
+STATURE_TOP_BIAS = 0.033
+
+
+def stature_from_tops(tops: list[float]) -> float:
+    """The performer's stature (m) from the highest return above the floor of each frame."""
+    return float(np.median(tops)) + STATURE_TOP_BIAS
+
+
+def simulate_apose(body, rng: np.random.Generator, *, distance: float = 3.0, height: float = 1.0):
+    """One ML-X frame of a mesh body holding the A-pose (its rest pose), facing the sensor from
+    `distance`: (the returns on the body (N, 3) world, the sensor's world position (3,))."""
+    from model.sensor import SensorSpec
+    from sim.lidar import LidarNoise, Mount, VirtualLidarSensor
+    from sim.room import floor_only
+
+    mount = Mount((0.0, height, distance), yaw_deg=180.0, pitch_deg=-5.0)
+    sensor = VirtualLidarSensor(SensorSpec(), mount, floor_only((0.0, 0.0), 0.0).mesh(), body,
+                                LidarNoise(0.015, 0.01))
+    scan = sensor.scan(body.rest_pose(), rng)
+    T = mount.T_world_sensor()
+    return scan.points[scan.foreground].astype(np.float64) @ T[:3, :3].T + T[:3, 3], np.asarray(mount.position)
+
+
 def stature_skeleton(stature_m: float) -> Skeleton:
     """The skeleton of the population's average build (`Phenotype()` but for height) at a stature."""
     return build_mesh_body(with_stature(Phenotype(hair=0.0), float(stature_m))).skeleton

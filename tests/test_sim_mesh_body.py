@@ -238,3 +238,45 @@ print("ok")
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip().endswith("ok")
     assert socket.socket.connect is not None
+
+
+def test_apose_fit_recovers_bone_lengths_of_a_bare_held_out_body():
+    from sim.performer_fit import bone_length_error_pct, fit_apose, simulate_apose, stature_skeleton
+
+    p = with_stature(Phenotype(gender=0.9, age=age_param(40), weight=0.85, muscle=0.2, proportions=0.3), 1.66)
+    assert in_test_region(p)
+    body = build_mesh_body(p)
+    pts, sensor = simulate_apose(body, np.random.default_rng(0))
+    fit = fit_apose(pts, sensor)
+    err = bone_length_error_pct(fit.skeleton, body.skeleton)
+    assert err < 4.0, err
+    assert abs(stature(fit.phenotype) - 1.66) < 0.05
+    # better than the average build at a stature 5 cm off
+    assert err < bone_length_error_pct(stature_skeleton(1.71), body.skeleton)
+
+
+def test_body_scale_streams_the_calibrated_lengths():
+    from model.bodyscale import BodyScale
+    from model.pose import PoseFrame
+    from model.skeleton import bandai_skeleton, standing_rotations
+
+    sk = bandai_skeleton()
+    rot = standing_rotations()
+    from model.kinematics import forward_kinematics
+    from model.pose import local_translations
+
+    root = np.array([0.3, 0.94, -1.0])
+    pos, _ = forward_kinematics(sk.parents, local_translations(root, rot, sk.offsets, root="origin"), rot)
+    pose = PoseFrame(root, rot, sk.offsets.copy(), np.zeros(2), pos)
+    lengths = np.linalg.norm(sk.offsets, axis=1) * 1.1
+    bs = BodyScale(sk)
+    bs.calibrate(lengths)
+    out = bs.apply(pose, np.zeros((10, 3)), np.zeros(10, dtype=bool))
+    np.testing.assert_allclose(np.linalg.norm(out.offsets[2:], axis=1), lengths[2:], rtol=1e-9)
+    assert out.root_position[1] == pytest.approx(0.94 * 1.1)
+    bs.reset()  # losing the person keeps the calibration
+    assert bs.lengths is not None
+    bs.calibrate(None)
+    assert bs.apply(pose, np.zeros((10, 3)), np.zeros(10, dtype=bool)) is pose
+    with pytest.raises(ValueError, match="bone lengths"):
+        bs.calibrate(np.full(3, 0.1))
