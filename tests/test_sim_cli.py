@@ -79,4 +79,4 @@ def test_unknown_choice_is_argparse_usage_error(capsys):
     with pytest.raises(SystemExit) as e:
         cmd_simulate([str(demo_clip_path("wave")), "--body", "tall"])
     assert e.value.code == 2
-    assert "invalid choice: 'tall'" in capsys.readouterr().err
+    assert "argument --body: 'tall': expected original, random, mesh, mesh-test or mesh:" in capsys.readouterr().err

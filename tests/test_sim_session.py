@@ -167,7 +167,7 @@ def test_bad_session_input():
         simulate_session(clip, distance=-1)
     with pytest.raises(ValueError, match="sensor_height must be a number"):
         simulate_session(clip, sensor_height="high")
-    with pytest.raises(ValueError, match="body must be 'original', 'random' or a BodyShape, got 'fat'"):
+    with pytest.raises(ValueError, match="body must be 'original', 'random', 'mesh', .* got 'fat'"):
         simulate_session(clip, body="fat")
     with pytest.raises(ValueError, match="room must be"):
         simulate_session(clip, room="castle")
