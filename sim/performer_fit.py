@@ -121,14 +121,16 @@ def stature_from_tops(tops: list[float]) -> float:
     return float(np.median(tops)) + STATURE_TOP_BIAS
 
 
-def simulate_apose(body, rng: np.random.Generator, *, distance: float = 3.0, height: float = 1.0):
+def simulate_apose(body, rng: np.random.Generator, *, distance: float = 4.0, height: float = 1.0):
     """One ML-X frame of a mesh body holding the A-pose (its rest pose), facing the sensor from
-    `distance`: (the returns on the body (N, 3) world, the sensor's world position (3,))."""
+    `distance`, the sensor level: (the returns on the body (N, 3) world, the sensor's world position
+    (3,)). 4 m: at 3 m the ML-X's 35 degrees of view end at 1.9 m (sensor 1 m high, level) and a
+    tall performer's head is cut off, which costs the fit (3.9 % vs 2.1 % on a 1.97 m body)."""
     from model.sensor import SensorSpec
     from sim.lidar import LidarNoise, Mount, VirtualLidarSensor
     from sim.room import floor_only
 
-    mount = Mount((0.0, height, distance), yaw_deg=180.0, pitch_deg=-5.0)
+    mount = Mount((0.0, height, distance), yaw_deg=180.0, pitch_deg=0.0)
     sensor = VirtualLidarSensor(SensorSpec(), mount, floor_only((0.0, 0.0), 0.0).mesh(), body,
                                 LidarNoise(0.015, 0.01))
     scan = sensor.scan(body.rest_pose(), rng)
