@@ -32,9 +32,10 @@ def prepare_clip(clip, *, seed: int, max_frames: int = 0, body: str = "original"
     from its empty-room frames and segment it once -> what every row's tracker runs on:
     {"segs", "stamps", "gt", "R", "t", "rate_hz"} (R, t: calibrated world -> clip world).
 
-    body: the performer ("original": the clip's own; "random": drawn from the seed). profile: the
-    simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is resampled to it,
-    and `max_frames` counts 20 Hz frames (the same seconds at any rate).
+    body: the performer ("original": the clip's own; "random": capsules drawn from the seed; "mesh",
+    "mesh-test": a skinned body of the training draw or of the held-out phenotypes, from the seed).
+    profile: the simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is
+    resampled to it, and `max_frames` counts 20 Hz frames (the same seconds at any rate).
     """
     from calibration.segment import Segmenter
     from calibration.store import calibrate_empty_room
@@ -70,14 +71,15 @@ def prepare_clip(clip, *, seed: int, max_frames: int = 0, body: str = "original"
     segs = [segmenter.apply(f) for f in frames[n_empty:]]
     return {"segs": segs, "stamps": session.timestamps[n_empty:], "gt": gt, "R": T_clip_cal[:3, :3],
             "t": T_clip_cal[:3, 3], "rate_hz": profile.rate_hz, "body": str(session["body"]),
-            "floor_y": float(session["floor_y"])}
+            "floor_y": float(session["floor_y"]), "seed": seed}
 
 
 def run_rows(prepared: dict, estimators: dict) -> dict:
     """Every estimator's row over one prepared clip, through its own `tracker.LiveTracker` (the live
     session's lost/found rule) -> {"pred": {row: arrays}, "gt": arrays}.
 
-    ``estimators``: {row: (estimator, use_ik, smoothing config or None[, body scale])}.
+    ``estimators``: {row: (estimator, use_ik, smoothing config or None[, body scale[, calibration]])}
+    (calibration: `performer_lengths`' method).
     """
     from model.kinematics import forward_kinematics
     from model.pose import local_translations
@@ -94,7 +96,11 @@ def run_rows(prepared: dict, estimators: dict) -> dict:
         config = rest[0] if rest else None
         config = None if config is None else dataclasses.replace(config, rate_hz=prepared["rate_hz"])
         scale = rest[1] if len(rest) > 1 else True
+        calibrate = rest[2] if len(rest) > 2 else None
         tracker = build_tracker(est, ik=use_ik, smoothing=config if config is not None else False, body_scale=scale)
+        if calibrate:
+            tracker.body_scale.calibrate(performer_lengths(calibrate, {"body": prepared["body"]}, segs,
+                                                           prepared["seed"]))
         # a new tracker resets the estimator first
         poses = [tracker.track(seg, timestamp=float(ts)) for seg, ts in zip(segs, stamps, strict=True)]
         F = len(poses)
@@ -129,6 +135,38 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     return run_rows(prepare_clip(clip, seed=seed, max_frames=max_frames, body=body, profile=profile), estimators)
 
 
+def performer_lengths(method: str, session, segs, seed: int) -> np.ndarray:
+    """Calibrated bone lengths (J,) of the session's performer: "apose" fits the body model to an
+    A-pose frame of the same (mesh) body (`sim.performer_fit`); "first-second" reads the stature
+    from the first 20 segmented frames' highest returns and takes the average build's skeleton."""
+    from sim.performer_fit import fit_apose, simulate_apose, stature_from_tops, stature_skeleton
+
+    if method == "first-second":
+        tops = [float(s.sampled[s.valid, 1].max()) for s in segs[:20] if s.valid.sum() >= 30]
+        if not tops:
+            raise ValueError("first-second calibration: no frame with 30 points on the performer")
+        return np.linalg.norm(stature_skeleton(stature_from_tops(tops)).offsets, axis=1)
+    if method == "apose":
+        from sim.mesh_body import Phenotype, build_mesh_body
+
+        body = json.loads(str(session["body"]))
+        if body.get("kind") != "mesh":
+            raise ValueError("an A-pose calibration needs a mesh body (--body mesh)")
+        mesh = build_mesh_body(Phenotype.from_dict(body))
+        pts, sensor = simulate_apose(mesh, np.random.default_rng(seed))
+        return np.linalg.norm(fit_apose(pts, sensor, seed=seed).skeleton.offsets, axis=1)
+    raise ValueError(f"unknown calibration {method!r}")
+
+
+def resolve_body(body: str, split: str, own_clips: bool = False) -> str:
+    """`--body` -> the `simulate_session` body: auto/capsule and mesh pick per split (see --help)."""
+    if body in ("auto", "capsule"):
+        return "original" if own_clips or split == "clip" else "random"
+    if body == "mesh":
+        return "mesh" if own_clips or split == "clip" else "mesh-test"
+    return body
+
+
 def cmd_evaluate(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="movin evaluate", description="Simulate -> infer -> the paper's metrics.")
     ap.add_argument("--bvh", nargs="*", help="clips to evaluate (default: --split's side of the shared data)")
@@ -136,8 +174,11 @@ def cmd_evaluate(argv: list[str]) -> int:
                     help="held-out clips, whole held-out styles, or whole held-out kinds of motion (model.splits)")
     ap.add_argument("--side", choices=("val", "test"), default="test",
                     help="choose checkpoints and settings on val; report test once")
-    ap.add_argument("--body", choices=("auto", "original", "random"), default="auto",
-                    help="performer's body: auto is the clip's own for --split clip, random bodies otherwise")
+    ap.add_argument("--body", choices=("auto", "capsule", "mesh", "original", "random", "mesh-test"), default="auto",
+                    help="performer's body: auto or capsule: capsules, the clip's own for --split clip, random "
+                         "ones otherwise; mesh: skinned Anny bodies, the held-out phenotypes (mesh-test) for "
+                         "--split style and content, the training draw for --split clip; original, random, "
+                         "mesh-test: that body for every split")
     ap.add_argument("--motion", type=Path, default=REPO.parent / "shared" / "motion" / "bandai-namco")
     ap.add_argument("--checkpoint", help="the model (default: shipped weights)")
     ap.add_argument("--ablation", action="append", default=[], metavar="NAME=CKPT",
@@ -153,6 +194,9 @@ def cmd_evaluate(argv: list[str]) -> int:
                     help="join the clips into takes of at least SECONDS, each through one tracker, and report "
                          "the error against time into the take (evaluation.take)")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--calibrate", action="append", default=[], choices=("first-second", "apose"),
+                    help="extra rows with the performer's bone lengths calibrated (sim.performer_fit): from the "
+                         "take's first second, or from an A-pose fit (mesh bodies); repeatable")
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
@@ -165,7 +209,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     from model.runtime import PoseEstimator
 
     clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
-    body = args.body if args.body != "auto" else "original" if args.bvh or args.split == "clip" else "random"
+    body = resolve_body(args.body, args.split, bool(args.bvh))
     if args.max_clips and len(clips) > args.max_clips:  # evenly spaced over the sorted list: every content and style
         clips = [clips[i] for i in np.linspace(0, len(clips) - 1, args.max_clips).round().astype(int)]
     if not clips:
@@ -182,6 +226,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     if args.zero_previous:
         estimators["MOVIN (ours), previous pose zeroed, no IK, no smoothing"] = (
             PoseEstimator.from_checkpoint(args.checkpoint, previous="zero"), False, None)
+    for method in args.calibrate:
+        estimators[f"MOVIN (ours), calibrated ({method})"] = (main, True, smooth, True, method)
     for item in args.ablation:
         name, _, ck = item.partition("=")
         estimators[name] = (PoseEstimator.from_checkpoint(ck), True, smooth)
