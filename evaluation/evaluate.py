@@ -210,7 +210,7 @@ def cmd_evaluate(argv: list[str]) -> int:
 
     clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
     body = resolve_body(args.body, args.split, bool(args.bvh))
-    if args.max_clips and len(clips) > args.max_clips:  # evenly spaced over the sorted list: every content and style
+    if args.max_clips and len(clips) > args.max_clips and not args.take:  # evenly spaced: every content and style
         clips = [clips[i] for i in np.linspace(0, len(clips) - 1, args.max_clips).round().astype(int)]
     if not clips:
         print("evaluate: no clips", file=sys.stderr)
