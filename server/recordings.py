@@ -24,9 +24,9 @@ import re
 import threading
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from fastapi import APIRouter, Depends, FastAPI, Query
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
@@ -247,6 +247,9 @@ def _count_frames(path: Path) -> int:
     return len(read_recording(path).frames)
 
 
+EXPORT_RATES = (20, 60)  # the recorded poses, or the display-rate stream (tracker.upsample)
+
+
 def router(recordings: Recordings) -> APIRouter:
     r = APIRouter(prefix="/api", tags=["recordings"])
 
@@ -269,8 +272,10 @@ def router(recordings: Recordings) -> APIRouter:
            responses={200: {"content": {"text/plain": {}}, "description": "BVH file"},
                       404: {"description": "No such recording"}, 422: {"description": "No poses recorded"}})
     async def recording_bvh(rid: str = RecordingId,
-                            rate: Literal[20, 60] = Query(20, description="20: the recorded poses; 60: the "
-                                                          "display-rate stream (docs/recordings.md)")) -> FileResponse:
+                            rate: int = Query(20, description="20: the recorded poses; 60: the display-rate "
+                                                              "stream (docs/recordings.md)")) -> FileResponse:
+        if rate not in EXPORT_RATES:
+            raise HTTPException(422, f"query parameter 'rate': {rate} is not one of {list(EXPORT_RATES)}")
         path = await run_in_threadpool(recordings.bvh, rid, rate)
         return FileResponse(path, media_type="text/plain; charset=utf-8", filename=f"{rid}.bvh")
 

@@ -28,7 +28,8 @@ let cameraFramed = false, lastSeq = null, lastFrameAt = 0, lastPoseAt = 0;
 const frameTimes = [], poseTimes = [], latencies = [], drawTimes = [], applied = [];
 const DISPLAY_STALE_MS = 500; // the 60 Hz stream counts as live while its joints keep coming
 const REPORT_EVERY_MS = 500; // how often this page tells the server its pose-to-apply
-let lastDisplayAt = -1e9, pendingPose = null, lastReport = 0;
+const FAST_RENDER_MS = 6; // a frame this cheap to draw may be drawn 60 times a second
+let lastDisplayAt = -1e9, pendingPose = null, lastReport = 0, renderMs = 0;
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
@@ -386,12 +387,17 @@ function resize() {
 function loop(now) {
   requestAnimationFrame(loop);
   controls.update();
-  const live60 = now - lastDisplayAt < DISPLAY_STALE_MS;
+  // every display frame while the 60 Hz stream streams, if a frame is cheap to draw here (a GPU);
+  // a software renderer that takes longer stays at ~30 fps, so the point feed keeps up
+  const live60 = now - lastDisplayAt < DISPLAY_STALE_MS && renderMs < FAST_RENDER_MS;
   if (!dirty || now - lastRender < (live60 ? 8 : 30)) return;
   const shown = pendingPose ? applyPendingPose() : null;
   resize();
   if (skeletonGroup.visible && now - lastPoseAt > 1500) { skeletonGroup.visible = false; rings.forEach((r) => { r.visible = false; }); }
+  const t0 = performance.now();
   renderer.render(scene, camera);
+  renderMs = 0.9 * renderMs + 0.1 * (performance.now() - t0);
+  stats.renderMs = renderMs;
   stats.renders += 1;
   drawTimes.push(now);
   if (shown) reportApplied(shown, now);
