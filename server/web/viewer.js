@@ -233,7 +233,8 @@ function showPose(msg) {
     stats.displayRate = msg.rate >= 50;
     stats.streamRate = msg.rate;
     pendingPose = msg;
-    dirty = true;
+    // a slow renderer draws the newest step with the next point frame instead (about 20 a second)
+    if (renderMs < FAST_RENDER_MS) dirty = true;
   }
 }
 
