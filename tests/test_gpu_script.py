@@ -2,6 +2,7 @@
 
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,10 @@ def test_pack_round_trip_keeps_features_and_groupings(tmp_path):
 def test_gpu_script_trains_from_a_pack_on_the_cpu(tmp_path):
     synthetic_cache(tmp_path / "cache", n_seq=2, frames=40)
     pack(tmp_path / "cache", tmp_path / "pack.npz")
-    env = {**os.environ, "PACK": str(tmp_path / "pack.npz"), "OUT": str(tmp_path / "out"), "WORK": str(tmp_path / "w"),
+    # the interpreter running the tests first on PATH: the script calls `python`, as on the GPU machine
+    path = os.pathsep.join([os.path.dirname(sys.executable), os.environ.get("PATH", "")])
+    env = {**os.environ, "PATH": path, "PACK": str(tmp_path / "pack.npz"), "OUT": str(tmp_path / "out"),
+           "WORK": str(tmp_path / "w"),
            "DEVICE": "cpu", "BF16": "false", "STEPS": "4", "BATCH": "4", "MINUTES": "2",
            "EXTRA": "--rollout=4 --warmup=1 --log_every=2 --ckpt_every=2 --threads=1", "OMP_NUM_THREADS": "1"}
     run = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_train.sh")], env=env, capture_output=True, text=True,
