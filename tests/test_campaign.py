@@ -204,3 +204,14 @@ def test_takes_join_clips_in_place_and_measure_error_over_time():
     pred["positions"][:, :2] = gt["positions"][:, :2]  # joint_Root and the pelvis stay true
     r = error_over_time(pred, gt)
     assert r["last_cm"] > 2 * r["first_cm"] > 0 and np.all(np.diff(r["mjpe_cm"]) > 0)
+
+
+def test_the_estimators_turns_are_the_view_frames():
+    """The live step's own turns (a 2 x 2 product, Python floats) are `model.viewframe`'s."""
+    from model.runtime import _turn_g, _turn_points
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(256, 3)).astype(np.float32)
+    np.testing.assert_allclose(_turn_points(pts, 0.8), turn(pts, 0.8), atol=1e-6)
+    g = rng.normal(size=17)
+    np.testing.assert_allclose(_turn_g(g, -1.3), turn_g(g, -1.3), atol=1e-12)
