@@ -113,6 +113,9 @@ class LiveValidator:
             self.sides[split] = prepare_side(chosen, seed=seed + 1000 * len(self.sides), frames=frames,
                                              body="random", cache_dir=cache_dir)
         self.n_frames = sum(len(p["segs"]) for v in self.sides.values() for p in v)
+        # which validation this is: scores of another (other clips, seeds or lengths) do not compare
+        self.key = hashlib.sha1(json.dumps([[p["clip"] for p in v] for v in self.sides.values()]
+                                           + [clips, frames, seed]).encode()).hexdigest()[:12]
 
     def __call__(self, model, norm) -> dict:
         from model.runtime import PoseEstimator

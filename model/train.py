@@ -638,8 +638,11 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
         entry.update({f"live_{k}": v for k, v in scores.items()})
         entry["live_seconds"] = time.time() - t0
         score = scores.get("score")
+        key = getattr(validator, "key", None)
+        if best is not None and best.get("val_key") != key:
+            best = None  # a new validation set: its scores do not compare with the old best's
         if score is not None and (best is None or score < best["score"]):
-            best = {"step": step, "score": float(score)}
+            best = {"step": step, "score": float(score), "val_key": key}
             save_checkpoint(out / "best.pt", eval_model(), norm,
                             {"training": {"step": step, "live": scores, "train_config": dataclasses.asdict(tcfg)}})
 

@@ -32,7 +32,9 @@ def main() -> int:
     if not live:
         raise SystemExit(f"{args.state}: no live validation in the log yet")
     ref_path = REPO / "docs" / "results" / "live_val_reference.json"
-    refs = json.loads(ref_path.read_text())["rows"] if ref_path.exists() else {}
+    doc = json.loads(ref_path.read_text()) if ref_path.exists() else {}
+    refs = {f"{k} (8x160)": v for k, v in doc.get("rows", {}).items()}
+    refs.update({f"{k} (16x200)": v for k, v in doc.get("rows_16x200", {}).items()})
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for ax, xkey, xlabel, scale in ((axes[0], "frames_seen", "supervised frames (millions)", 1e-6),
                                     (axes[1], "wall_seconds", "training wall time (hours)", 1 / 3600)):
@@ -43,12 +45,14 @@ def main() -> int:
             ax.plot(x, [h[key] for h in live], style, ms=4, label=label)
         for name, r in refs.items():
             ax.axhline(r["score"], color="grey", lw=0.8, ls=":")
-            ax.text(x[0], r["score"], f" {Path(name).stem}: {r['score']:.2f}", fontsize=7, va="bottom", color="grey")
+            ax.text(x[-1], r["score"], f"{Path(name.split(' ')[0]).stem} {name.split(' ')[1]}: {r['score']:.2f} ",
+                    fontsize=7, va="bottom", ha="right", color="grey")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("live MJPE (cm, authors' definition)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    axes[0].set_title("campaign: cold-start live validation")
+    fig.suptitle("campaign: cold-start live validation (8 x 160 frames a side to step 2000, then 16 x 200)",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     print(f"campaign_curve: {len(live)} validations, last step {live[-1]['step']}, "
