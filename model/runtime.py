@@ -45,7 +45,7 @@ from model.features import CONTACTS, Normaliser, PoseDecoder, pose_features
 from model.pointops import precompute_groups
 from model.pose import PoseFrame
 from model.skeleton import Skeleton, bandai_skeleton, bandai_tpose_rotations
-from model.viewframe import G_VECTORS
+from model.viewframe import turn, turn_g
 
 SHIPPED = Path(__file__).parent / "weights" / "movin.pt"
 BACKENDS = ("auto", "onnx", "torchscript", "eager")
@@ -203,24 +203,6 @@ def _resolve_backend(backend: str) -> str:
     return "onnx"
 
 
-def _turn_points(points: np.ndarray, yaw: float) -> np.ndarray:
-    """`model.viewframe.turn` of (N, 3) float32 points by one yaw, as one 2 x 2 product on (x, z)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    out = points.copy()
-    out[:, 0::2] = points[:, 0::2] @ np.array([[c, -s], [s, c]], dtype=points.dtype)
-    return out
-
-
-def _turn_g(g: np.ndarray, yaw: float) -> np.ndarray:
-    """`model.viewframe.turn_g` of one frame's g (17,) on Python floats (a few microseconds)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    vals = g.tolist()
-    for i in G_VECTORS:
-        x, z = vals[i], vals[i + 2]
-        vals[i], vals[i + 2] = x * c + z * s, -x * s + z * c
-    return np.array(vals, dtype=g.dtype)
-
-
 class PoseEstimator:
     def __init__(
         self,
@@ -325,7 +307,7 @@ class PoseEstimator:
         centred = np.where(valid[:, None], sampled - centroid.astype(np.float32), 0.0).astype(np.float32, copy=False)
         yaw = math.atan2(centroid[0], centroid[2]) if self._view else 0.0
         if self._view:  # the cloud in its view frame (model.viewframe): distances, hence groupings, unchanged
-            centred = _turn_points(centred, -yaw)
+            centred = turn(centred, -yaw)
         groups = precompute_groups(centred, valid, sa1=self.cfg.sa1, sa2=self.cfg.sa2)
         feat = self._graphs.encode(centred[None], *(groups[k][None] for k in ("c1", "g1", "c2", "g2")))
         t = self._steps / HISTORY_RATE_HZ if timestamp is None else float(timestamp)
@@ -340,9 +322,9 @@ class PoseEstimator:
         # (1, H, 3): each history frame's centroid from this one's, in float64 and then rounded
         offsets = np.array([[(hx - cx, hy - cy, hz - cz) for _, _, (hx, hy, hz), _ in hist]], np.float32)
         if self._view:
-            offsets = _turn_points(offsets[0], -yaw)[None]
+            offsets = turn(offsets, -yaw)
             if self._yaw_prev is not None and self._yaw_prev != yaw:  # the previous pose, seen from this view
-                g_raw = _turn_g(self._g_prev[0].astype(np.float64) * self._gs + self._gm, self._yaw_prev - yaw)
+                g_raw = turn_g(self._g_prev[0].astype(np.float64) * self._gs + self._gm, self._yaw_prev - yaw)
                 self._g_prev = ((g_raw - self._gm) / self._gs).astype(np.float32)[None]
         pres = np.array([[float(h[3]) for h in hist]], np.float32)  # (1, H)
         if self.z_mode == "sample":
@@ -359,7 +341,7 @@ class PoseEstimator:
             self._yaw_prev = yaw
         g = g_hat[0] * self._gs + self._gm
         if self._view:
-            g = _turn_g(g, yaw)  # back to the calibrated world
+            g = turn_g(g, yaw)  # back to the calibrated world
         x = x_hat[0] * self._xs + self._xm
         return PoseFrame(**self._decode(g, x, centroid))
 

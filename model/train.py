@@ -26,7 +26,7 @@ from model.cvae import MovinCVAE
 from model.features import CONTACTS, LOCAL_INDEX, Normaliser
 from model.skeleton import BANDAI_JOINTS, bandai_skeleton
 from model.torch_kinematics import forward_kinematics, matrix_from_sixd
-from model.viewframe import turn, turn_g, turn_g_torch, view_yaw
+from model.viewframe import turn, turn_g, turn_g_torch, turn_torch, view_yaw
 
 # The limbs' far joints, whose error dominates the MJPE (`end_weight`).
 END_JOINTS = ("LowerArm_L", "Hand_L", "LowerArm_R", "Hand_R", "LowerLeg_L", "Foot_L", "Toes_L",
@@ -288,12 +288,9 @@ class Trainer:
             return g_prev_n
         yaw = np.radians(rng.normal(0.0, tc.cond_yaw_deg, B)) + np.pi * (rng.random(B) < tc.cond_flip)
         yaw = np.where(rng.random(B) < tc.cond_noise, yaw, 0.0)
-        c = torch.as_tensor(np.cos(yaw), dtype=torch.float32, device=self.device)
-        s = torch.as_tensor(np.sin(yaw), dtype=torch.float32, device=self.device)
+        yaw_t = torch.as_tensor(yaw, dtype=torch.float32, device=self.device)[:, None]
         raw = g_prev_n * self.gs + self.gm
-        d6 = raw[:, 3:9].reshape(B, 2, 3)  # the rotation's first two columns, each turned by R_y
-        x, y, z = d6[..., 0], d6[..., 1], d6[..., 2]
-        turned = torch.stack([c[:, None] * x + s[:, None] * z, y, -s[:, None] * x + c[:, None] * z], dim=-1)
+        turned = turn_torch(raw[:, 3:9].reshape(B, 2, 3), yaw_t)  # the rotation's two columns, each by R_y
         raw = torch.cat([raw[:, :3], turned.reshape(B, 6), raw[:, 9:]], dim=1)
         return (raw - self.gm) / self.gs
 
@@ -563,15 +560,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
         norm = normaliser_from(cache, tcfg, cfg)
     model.to(device)
     if ckpt_path.exists():
-        if ck["optimizer"]["state"] and any(v.dtype == torch.bfloat16 for st in ck["optimizer"]["state"].values()
-                                            for v in st.values() if torch.is_tensor(v)):
-            load_optimizer_state(opt, ck["optimizer"], device)
-        else:
-            opt.load_state_dict(ck["optimizer"])
-            for state in opt.state.values():
-                for k, v in state.items():
-                    if torch.is_tensor(v) and k != "step":
-                        state[k] = v.to(device)
+        load_optimizer_state(opt, ck["optimizer"], device)  # fp32 or bf16 moments
         del ck
     ema = EMA(model, tcfg.ema, updates=ema_updates) if tcfg.ema > 0 else None
     if ema is not None and ema_state is not None:
@@ -633,7 +622,8 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
         nonlocal best
         threads = torch.get_num_threads()
         t0 = time.time()
-        scores = validator(eval_model(), norm)
+        weights = eval_model()
+        scores = validator(weights, norm)
         torch.set_num_threads(threads)  # whatever the live path set, training keeps its own
         entry.update({f"live_{k}": v for k, v in scores.items()})
         entry["live_seconds"] = time.time() - t0
@@ -643,7 +633,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             best = None  # a new validation set: its scores do not compare with the old best's
         if score is not None and (best is None or score < best["score"]):
             best = {"step": step, "score": float(score), "val_key": key}
-            save_checkpoint(out / "best.pt", eval_model(), norm,
+            save_checkpoint(out / "best.pt", weights, norm,
                             {"training": {"step": step, "live": scores, "train_config": dataclasses.asdict(tcfg)}})
 
     while step < tcfg.steps:

@@ -16,6 +16,8 @@ local features x are in the pelvis' own frame and do not change. Contacts do not
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -32,8 +34,14 @@ def view_yaw(centroids: np.ndarray) -> np.ndarray:
 
 def turn(vectors: np.ndarray, yaw: np.ndarray | float) -> np.ndarray:
     """Vectors (..., 3) turned by ``yaw`` about +y (broadcast over the leading dimensions):
-    (x, z) -> (x cos + z sin, -x sin + z cos), the rotation R_y(yaw)."""
+    (x, z) -> (x cos + z sin, -x sin + z cos), the rotation R_y(yaw). One yaw (a Python float,
+    the live step's case) is one 2 x 2 product on (x, z)."""
     v = np.asarray(vectors)
+    if isinstance(yaw, float):
+        c, s = math.cos(yaw), math.sin(yaw)
+        out = v.copy()
+        out[..., 0::2] = v[..., 0::2] @ np.array([[c, -s], [s, c]], dtype=v.dtype)
+        return out
     c, s = np.cos(yaw), np.sin(yaw)
     c, s = np.asarray(c)[..., None], np.asarray(s)[..., None]
     x, y, z = v[..., 0:1], v[..., 1:2], v[..., 2:3]
@@ -41,7 +49,16 @@ def turn(vectors: np.ndarray, yaw: np.ndarray | float) -> np.ndarray:
 
 
 def turn_g(g: np.ndarray, yaw: np.ndarray | float) -> np.ndarray:
-    """Global features (..., 17) with their five 3-vectors turned by ``yaw`` about +y."""
+    """Global features (..., 17) with their five 3-vectors turned by ``yaw`` about +y. One frame's
+    g (17,) and one yaw (a Python float) go on Python floats: numpy's per-call cost is the whole
+    cost at that size."""
+    if isinstance(yaw, float) and np.ndim(g) == 1:
+        c, s = math.cos(yaw), math.sin(yaw)
+        vals = np.asarray(g).tolist()
+        for i in G_VECTORS:
+            x, z = vals[i], vals[i + 2]
+            vals[i], vals[i + 2] = x * c + z * s, -x * s + z * c
+        return np.array(vals, dtype=np.asarray(g).dtype)
     g = np.array(g, copy=True)
     yaw = np.asarray(yaw)
     for i in G_VECTORS:

@@ -206,12 +206,11 @@ def test_takes_join_clips_in_place_and_measure_error_over_time():
     assert r["last_cm"] > 2 * r["first_cm"] > 0 and np.all(np.diff(r["mjpe_cm"]) > 0)
 
 
-def test_the_estimators_turns_are_the_view_frames():
-    """The live step's own turns (a 2 x 2 product, Python floats) are `model.viewframe`'s."""
-    from model.runtime import _turn_g, _turn_points
-
+def test_one_yaws_fast_turns_equal_the_broadcast_ones():
+    """The live step's case (one yaw, a Python float: a 2 x 2 product, Python floats for g) turns
+    as the broadcast arrays do."""
     rng = np.random.default_rng(5)
     pts = rng.normal(size=(256, 3)).astype(np.float32)
-    np.testing.assert_allclose(_turn_points(pts, 0.8), turn(pts, 0.8), atol=1e-6)
+    np.testing.assert_allclose(turn(pts, 0.8), turn(pts, np.full(256, 0.8)), atol=1e-6)
     g = rng.normal(size=17)
-    np.testing.assert_allclose(_turn_g(g, -1.3), turn_g(g, -1.3), atol=1e-12)
+    np.testing.assert_allclose(turn_g(g, -1.3), turn_g(g[None], np.array([-1.3]))[0], atol=1e-12)
