@@ -12,7 +12,7 @@ import signal
 import sys
 from pathlib import Path
 
-from model.train import STOP, cmd_export, resolve_config, train
+from model.train import STOP, cache_folders, cmd_export, resolve_config, train
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MOTION = REPO.parent / "shared" / "motion" / "bandai-namco"
@@ -35,7 +35,7 @@ def cmd_train(argv: list[str]) -> int:
             from evaluation.live_val import LiveValidator
 
             validator = LiveValidator(DEFAULT_MOTION, clips=tcfg.val_clips, frames=tcfg.val_frames,
-                                      cache_dir=Path(tcfg.cache))
+                                      cache_dir=cache_folders(tcfg.cache)[0])
             print(f"train: live validation on {validator.n_frames} frames "
                   f"({', '.join(f'{k} val' for k in validator.sides)}, random bodies, cold start)")
         else:

@@ -38,7 +38,7 @@ STOP = threading.Event()  # set by SIGINT/SIGTERM: the run stops after the step 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    cache: str = str(REPO / "data" / "cache")
+    cache: str = str(REPO / "data" / "cache")  # a `movin dataset` folder, or several joined by commas
     out: str = str(REPO / "runs" / "movin")
     steps: int = 3000
     batch: int = 32
@@ -75,6 +75,10 @@ class TrainConfig:
     w_global: float = 1.0  # L1 on normalised global features (contacts excluded with model.contact_logits)
     w_contact: float = 1.0  # binary cross-entropy on the contact logits (model.contact_logits only)
     w_root: float = 0.0  # L1 of the pelvis position relative to the cloud, metres
+    # L1 (metres, end joints weighted) of the joints about the pelvis turned by the pelvis rotation:
+    # what the avatar shows, facing included. The character-frame FK term (w_fk) cannot see a
+    # body turned the wrong way; this one weighs a wrong facing by the body's extent.
+    w_fk_world: float = 0.0
     end_weight: float = 1.0  # FK weight of the limbs' far joints (lower arms, hands, lower legs, feet, toes); others 1
     std_floor: float = 1e-3  # lower bound of every feature's standard deviation in the normaliser
     prev_dropout: float = 0.0  # probability, each rollout step, that the previous pose is dropped (the mean pose)
@@ -128,13 +132,26 @@ def resolve_config(argv: list[str]) -> TrainConfig:
     return TrainConfig(**values, model=model)
 
 
-class Cache:
-    """All sequences of one split in memory, concatenated, with their boundaries."""
+def cache_folders(cache: str) -> list[Path]:
+    """`TrainConfig.cache`: one folder of `movin dataset`, or several joined by commas (for example
+    capsule and mesh bodies); their training sides are trained on together, the first one's
+    validation side validates."""
+    folders = [Path(c.strip()) for c in str(cache).split(",") if c.strip()]
+    if not folders:
+        raise SystemExit(f"movin train: --cache names no folder: {cache!r}")
+    return folders
 
-    def __init__(self, folder: Path):
-        files = sorted(f for f in Path(folder).glob("*.npz") if not f.name.endswith(".tmp.npz"))
+
+class Cache:
+    """All sequences of one split in memory, concatenated, with their boundaries; ``folder`` may be
+    a list of folders, read in order."""
+
+    def __init__(self, folder: Path | list[Path]):
+        folders = folder if isinstance(folder, list) else [folder]
+        files = [f for d in folders for f in sorted(Path(d).glob("*.npz")) if not f.name.endswith(".tmp.npz")]
         if not files:
-            raise FileNotFoundError(f"no training sequences (*.npz) in {folder}; run `movin dataset` first")
+            where = ", ".join(str(d) for d in folders)
+            raise FileNotFoundError(f"no training sequences (*.npz) in {where}; run `movin dataset` first")
         keys = ("points", "present", "c1", "g1", "c2", "g2", "g", "x", "centroids")
         parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         starts, offsets = [], []
@@ -305,6 +322,13 @@ class Trainer:
         pos, _ = forward_kinematics(self.parents, trans, mats)
         return pos[:, self.local_index]
 
+    def fk_world_error(self, fk_hat, sixd_hat, fk_true, sixd_true) -> torch.Tensor:
+        """Weighted L1 (metres) between the character positions (B, 20, 3) of each side turned by its
+        pelvis rotation (6D, (B, 6), raw): the joints about the pelvis as the avatar shows them."""
+        r_hat, r_true = matrix_from_sixd(sixd_hat), matrix_from_sixd(sixd_true)
+        err = (fk_hat @ r_hat.transpose(1, 2) - fk_true @ r_true.transpose(1, 2)).abs().mean(-1)  # (B, 20)
+        return (err * self.fk_w).mean()
+
     def to_view(self, g_n: torch.Tensor, dyaw: torch.Tensor) -> torch.Tensor:
         """Normalised g (B, G) seen from a view turned by ``dyaw`` (B,) about +y (`model.viewframe`)."""
         return (turn_g_torch(g_n * self.gs + self.gm, dyaw) - self.gm) / self.gs
@@ -342,7 +366,7 @@ class Trainer:
         x_prev = torch.where(cold[..., None], torch.zeros_like(x_prev), x_prev)
         view = m.cfg.view_frame
         total = torch.zeros((), device=self.device)
-        parts = torch.zeros(6, device=self.device)  # local, global, fk, kl, contact, root summed over the rollout
+        parts = torch.zeros(7, device=self.device)  # local, global, fk, kl, contact, root, fk_world: rollout sums
         zero = torch.zeros((), device=self.device)
         for k in range(T):
             if k > 0:
@@ -372,20 +396,25 @@ class Trainer:
             else:
                 l_global, l_contact = g_err.mean(), zero
             x_raw = x_hat * self.xs + self.xm
-            fk_err = (self.fk_positions(x_raw, batch["bone"]) - batch["x"][:, k, :, :3]).abs().mean(-1)  # (B, 20)
+            fk_hat = self.fk_positions(x_raw, batch["bone"])  # (B, 20, 3) character frame
+            fk_err = (fk_hat - batch["x"][:, k, :, :3]).abs().mean(-1)  # (B, 20)
             l_fk = (fk_err * self.fk_w).mean()
+            l_fkw = zero
+            if tc.w_fk_world > 0:  # turned by the pelvis rotation: the avatar as shown (its facing)
+                l_fkw = self.fk_world_error(fk_hat, g_hat[:, 3:9] * self.gs[3:9] + self.gm[3:9],
+                                            batch["x"][:, k, :, :3], batch["g"][:, k, 3:9])
             l_root = ((g_hat[:, :3] - g_n[:, k, :3]) * self.gs[:3]).abs().mean() if tc.w_root > 0 else zero
             l_kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).mean()
             total = total + (tc.w_local * l_local + tc.w_global * l_global + tc.w_fk * l_fk + tc.w_kl * l_kl
-                             + tc.w_contact * l_contact + tc.w_root * l_root)
-            parts = parts + torch.stack([l_local, l_global, l_fk, l_kl, l_contact, l_root]).detach()
+                             + tc.w_contact * l_contact + tc.w_root * l_root + tc.w_fk_world * l_fkw)
+            parts = parts + torch.stack([l_local, l_global, l_fk, l_kl, l_contact, l_root, l_fkw]).detach()
             own = torch.as_tensor(rng.random(B) < p_own, device=self.device)[:, None]
             g_out = g_hat.detach()
             if self.logits:  # fed back as probabilities, as the live path does
                 g_out = torch.cat([g_out[:, : CONTACTS.start], torch.sigmoid(g_out[:, CONTACTS])], dim=1)
             g_prev = torch.where(own, g_out, g_n[:, k])
             x_prev = torch.where(own[..., None], x_hat.detach(), x_n[:, k])
-        names = ("local", "global", "fk", "kl", "contact", "root")
+        names = ("local", "global", "fk", "kl", "contact", "root", "fk_world")
         logs = dict(zip(names, (parts / T).tolist(), strict=True))  # one device sync
         return total / T, logs
 
@@ -526,8 +555,9 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
     out = Path(tcfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(tcfg), indent=1))
-    cache = Cache(Path(tcfg.cache) / "train")
-    val_dir = Path(tcfg.cache) / "val"
+    folders = cache_folders(tcfg.cache)
+    cache = Cache([f / "train" for f in folders])
+    val_dir = folders[0] / "val"
     val = Cache(val_dir) if any(val_dir.glob("*.npz")) else None
     cfg = MovinConfig.from_dict(tcfg.model)
     ckpt_path = Path(tcfg.state) if tcfg.state else out / "checkpoint.pt"
@@ -679,9 +709,11 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             val_txt = f" val {entry['val_loss']:.3f} (fk {entry['val_fk'] * 100:.1f} cm)" if "val_loss" in entry else ""
             if "live_score" in entry:
                 val_txt += f" live MJPE {entry['live_score']:.2f} cm"
+            fkw_txt = f"fk_world {entry['fk_world'] * 100:.2f}cm " if tcfg.w_fk_world > 0 else ""
             print(
                 f"step {step}/{tcfg.steps} loss {entry['loss']:.4f} local {entry['local']:.3f} "
-                f"global {entry['global']:.3f} fk {entry['fk'] * 100:.2f}cm kl {entry['kl']:.3f} "
+                f"global {entry['global']:.3f} fk {entry['fk'] * 100:.2f}cm "
+                f"{fkw_txt}kl {entry['kl']:.3f} "
                 f"p_own {p_own:.2f}{val_txt} | {rate:.2f} step/s ({entry['samples_per_s']:.0f} frames/s), "
                 f"eta {eta / 60:.1f} min",
                 flush=True,

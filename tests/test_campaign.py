@@ -214,3 +214,41 @@ def test_one_yaws_fast_turns_equal_the_broadcast_ones():
     np.testing.assert_allclose(turn(pts, 0.8), turn(pts, np.full(256, 0.8)), atol=1e-6)
     g = rng.normal(size=17)
     np.testing.assert_allclose(turn_g(g, -1.3), turn_g(g[None], np.array([-1.3]))[0], atol=1e-12)
+
+
+def test_world_fk_term_sees_a_wrong_facing_the_character_frame_does_not():
+    """The facing term (w_fk_world) is zero for the true pose and grows with a body turned the wrong
+    way, which the character-frame FK term cannot see (it is the same pose)."""
+    from model.train import TrainConfig, Trainer
+    from model.viewframe import turn_torch
+
+    cfg = MovinConfig(view_frame=True, contact_logits=True)
+    model = MovinCVAE(cfg)
+    norm = Normaliser(np.zeros(17), np.ones(17), np.zeros((20, 15)), np.ones((20, 15)))
+    tr = Trainer(model, norm, TrainConfig(end_weight=2.0, threads=1))
+    g = torch.tensor(np.random.default_rng(0).normal(size=(3, 20, 3)) * 0.3, dtype=torch.float32)
+    sixd = torch.tensor([[1.0, 0, 0, 0, 1, 0]] * 3)  # identity: columns (1, 0, 0) and (0, 1, 0)
+    assert float(tr.fk_world_error(g, sixd, g, sixd)) == 0.0
+    errs = []
+    for deg in (10.0, 90.0, 180.0):
+        yaw = torch.full((3, 1), np.radians(deg), dtype=torch.float32)
+        turned = turn_torch(sixd.reshape(3, 2, 3), yaw).reshape(3, 6)
+        errs.append(float(tr.fk_world_error(g, turned, g, sixd)))
+    assert 0.0 < errs[0] < errs[1] < errs[2]
+
+
+def test_a_cache_of_several_folders_trains_on_all_of_them(tmp_path):
+    """`cache` may join folders (capsule and mesh bodies): the training side is every folder's
+    sequences, and no rollout window crosses from one sequence into another."""
+    from model.train import Cache, cache_folders
+
+    synthetic_cache(tmp_path / "a")
+    synthetic_cache(tmp_path / "b")
+    one = Cache(tmp_path / "a" / "train")
+    both = Cache([f / "train" for f in cache_folders(f"{tmp_path / 'a'}, {tmp_path / 'b'}")])
+    assert both.n_sequences == 2 * one.n_sequences and both.n_frames == 2 * one.n_frames
+    starts = both.window_starts(4)
+    assert np.all(both.seq_start[starts] == both.seq_start[starts + 3])
+    assert np.all(starts - 1 >= both.seq_start[starts])
+    with pytest.raises(SystemExit, match="names no folder"):
+        cache_folders(" , ")
