@@ -17,36 +17,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from calibration.errors import CalibrationError
+from calibration.frames import as_points, check_keys, finite_rows, frames_list, squared_ranges
 from model.sensor import SensorSpec
-
-
-def _as_points(points, what: str) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise CalibrationError(f"{what} has shape {points.shape}, expected (N, 3) points")
-    return points
-
-
-def squared_ranges(points: np.ndarray) -> np.ndarray:
-    """(N,) squared distance from the sensor of each row of ``points`` (N, 3), in their dtype;
-    non-finite where a coordinate is. A matrix-vector product: a quarter of einsum's cost."""
-    return (points * points) @ np.ones(3, dtype=points.dtype)
-
-
-def _finite(points: np.ndarray) -> np.ndarray:
-    """Rows that are finite and not the (0, 0, 0) many drivers write for 'no return'."""
-    ok = np.isfinite(points).all(axis=1)
-    ok[ok] = np.abs(points[ok]).sum(axis=1) > 1e-9
-    return ok
-
-
-def _frames_list(frames) -> list[np.ndarray]:
-    if isinstance(frames, np.ndarray) and frames.ndim == 2:
-        frames = [frames]
-    frames = [_as_points(f, f"background frame {i}") for i, f in enumerate(frames)]
-    if not frames:
-        raise CalibrationError("no empty frames given for the background model")
-    return frames
 
 
 class BeamBackground:
@@ -89,11 +61,11 @@ class BeamBackground:
 
     def fit(self, frames) -> BeamBackground:
         """Fit on a list of empty frames, each (N, 3) sensor-frame points."""
-        frames = _frames_list(frames)
+        frames = frames_list(frames)
         n_beams = self.spec.n_beams
         ranges = np.full((len(frames), n_beams), np.inf)  # (F, B)
         for f, s_points in enumerate(frames):
-            s_points = s_points[_finite(s_points)]
+            s_points = s_points[finite_rows(s_points)]
             beam = self.spec.beam_index(s_points)
             inside = beam >= 0
             # Two returns on one beam (never from a clean grid) keep the nearer one.
@@ -131,7 +103,7 @@ class BeamBackground:
         """
         if not self.fitted:
             raise CalibrationError("BeamBackground.foreground_mask called before fit")
-        s_points = _as_points(s_points, "frame")
+        s_points = as_points(s_points, "frame")
         if beam is None:
             beam = self.spec.beam_index(s_points)
         inside = beam >= 0
@@ -155,7 +127,7 @@ class BeamBackground:
     @classmethod
     def from_arrays(cls, arrays: dict, spec: SensorSpec | None = None) -> BeamBackground:
         spec = SensorSpec() if spec is None else spec
-        _check_keys(arrays, ("range", "spread", "hit_fraction", "params", "grid"), "beam background")
+        check_keys(arrays, ("range", "spread", "hit_fraction", "params", "grid"), "beam background")
         grid = np.asarray(arrays["grid"]).tolist()
         if grid != [spec.rows, spec.cols]:
             raise CalibrationError(
@@ -199,8 +171,8 @@ class VoxelBackground:
         return self.points is not None
 
     def fit(self, frames) -> VoxelBackground:
-        frames = _frames_list(frames)
-        merged = np.concatenate([f[_finite(f)] for f in frames], axis=0)
+        frames = frames_list(frames)
+        merged = np.concatenate([f[finite_rows(f)] for f in frames], axis=0)
         if len(merged) == 0:
             raise CalibrationError("background frames have no finite returns")
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
@@ -217,8 +189,8 @@ class VoxelBackground:
         """(N,) bool: which returns (N, 3) are away from the room. Non-finite rows are False."""
         if not self.fitted:
             raise CalibrationError("VoxelBackground.foreground_mask called before fit")
-        s_points = _as_points(s_points, "frame")
-        ok = _finite(s_points)
+        s_points = as_points(s_points, "frame")
+        ok = finite_rows(s_points)
         mask = np.zeros(len(s_points), dtype=bool)
         if not ok.any():
             return mask
@@ -240,7 +212,7 @@ class VoxelBackground:
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> VoxelBackground:
-        _check_keys(arrays, ("points", "params"), "voxel background")
+        check_keys(arrays, ("points", "params"), "voxel background")
         params = np.asarray(arrays["params"], dtype=np.float64)
         if params.shape != (3,):
             raise CalibrationError(f"voxel background params have shape {params.shape}, expected (3,)")
@@ -252,25 +224,3 @@ class VoxelBackground:
         bg = cls(voxel_size=params[0], margin=params[1], slope=params[2])
         bg._set_points(points)
         return bg
-
-
-def _check_keys(arrays, keys, what: str) -> None:
-    missing = [k for k in keys if k not in arrays]
-    if missing:
-        raise CalibrationError(f"{what} is missing arrays {missing}")
-
-
-def background_from_arrays(arrays: dict, spec: SensorSpec | None = None):
-    """Rebuild a ``BeamBackground``, ``VoxelBackground`` or ``SphericalBackground`` from ``to_arrays``."""
-    if "kind" not in arrays:
-        raise CalibrationError("background arrays have no 'kind'")
-    kind = str(np.asarray(arrays["kind"]))
-    if kind == "beam":
-        return BeamBackground.from_arrays(arrays, spec)
-    if kind == "voxel":
-        return VoxelBackground.from_arrays(arrays)
-    if kind == "spherical":
-        from calibration.spherical import SphericalBackground
-
-        return SphericalBackground.from_arrays(arrays)
-    raise CalibrationError(f"unknown background kind {kind!r}, expected 'beam', 'voxel' or 'spherical'")

@@ -55,12 +55,13 @@ def synthetic_scene(n_frames: int, *, seed: int = 0):
 
 def session_scene(path: str):
     """(calibration fitted on the session's empty frames, the other frames)."""
-    from calibration.cli import Session, calibrate_session
+    from calibration.cli import Session
+    from calibration.policy import calibrate_session
 
     session = Session(path)
     if session.empty_frames == 0:
         raise CalibrationError(f"session {path!r} has no empty frames to calibrate on")
-    calibration = calibrate_session(session, range(session.empty_frames))
+    calibration = calibrate_session([session.frame(i) for i in range(session.empty_frames)], session.file)
     return calibration, [session.frame(i) for i in range(session.empty_frames, session.n_frames)]
 
 

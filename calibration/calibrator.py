@@ -21,9 +21,6 @@ if TYPE_CHECKING:  # the store, the fits and the segmenter load Open3D: when fir
 
 log = logging.getLogger(__name__)
 
-GROUND_PARAMS = ("distance_threshold", "ransac_n", "num_iterations")
-
-
 class Calibrator:
     """Fits, validates and persists the calibration of each sensor under ``directory``."""
 
@@ -92,58 +89,12 @@ class Calibrator:
             background: bool = False, kind: str = "auto", profile: str | None = None,
             **params: Any) -> Calibration:
         """A new calibration from ``frames`` (each (N, 3) sensor points), saved; ``base`` keeps what
-        is not refitted (the ground when only the background is captured, and vice versa).
+        is not refitted (the ground when only the background is captured, and vice versa). The
+        policy is ``calibration.policy.calibrate``'s, the one every offline command uses: kind
+        (``auto``, ``beam``, ``voxel``, ``spherical``), profile (the ``formats.profiles`` name the
+        sensor gave, or None: the pattern is read off the frames) and the ground parameters are
+        its."""
+        from calibration.policy import calibrate
 
-        kind: the background model, ``auto`` (the per-beam model for a fixed grid matching the
-        sensor spec, spherical bins otherwise), ``beam``, ``voxel`` or ``spherical``
-        (``calibration.pattern.choose_background``). profile: the ``sim.profiles`` name the sensor
-        gave, or None: then the pattern is read off the frames. A known profile also gives the
-        calibration its ``SensorSpec`` (rate, range limits) when the background is fitted, the
-        ray-by-ray ground of fixed rings and pixels (``ground_for_profile``) and, for a sparse
-        pattern, the clustering's ``segment`` parameters (``segment_parameters``; a value the
-        calibration already has wins).
-        """
-        from calibration.ground import estimate_ground
-        from calibration.pattern import BACKGROUND_KINDS, choose_background
-        from calibration.spherical import ground_for_profile, segment_parameters
-        from calibration.store import Calibration
-
-        unknown = set(params) - set(GROUND_PARAMS)
-        if unknown:
-            raise CalibrationError(f"unknown calibration parameters {sorted(unknown)}")
-        if background and kind not in BACKGROUND_KINDS:
-            raise CalibrationError(f"background kind {kind!r} is not one of {', '.join(BACKGROUND_KINDS)}")
-        sensor_profile = resolve_profile(profile)
-        calibration = base if base is not None else Calibration(sensor_id=sensor)
-        if sensor_profile is not None and background:
-            calibration = dataclasses.replace(calibration, sensor=sensor_profile.spec())
-        if ground:
-            estimate = (estimate_ground(frames, **params) if sensor_profile is None
-                        else ground_for_profile(frames, sensor_profile, **params))
-            calibration = calibration.with_ground(estimate, **params)
-        elif not calibration.has_ground:
-            raise CalibrationError(f"sensor {sensor!r} has no ground calibration to add a background to")
-        if background:
-            choice = choose_background(frames, kind, spec=calibration.sensor, profile=sensor_profile)
-            calibration = calibration.with_background(choice.model.fit(frames))
-            sections: dict[str, dict] = {"background": choice.record}
-            if sensor_profile is not None:
-                sections["sensor_profile"] = {"name": sensor_profile.name}
-            segment = segment_parameters(choice.pattern) if choice.pattern is not None else {}
-            if segment:
-                sections["segment"] = {**segment, **calibration.parameters.get("segment", {})}
-            calibration = calibration.with_parameters(**sections)
-        return self.save(sensor, calibration)
-
-
-def resolve_profile(name: str | None):
-    """The ``sim.profiles.SensorProfile`` called ``name`` (None: None); CalibrationError naming the
-    known ones otherwise."""
-    if name is None:
-        return None
-    from sim.profiles import get_profile
-
-    try:
-        return get_profile(str(name))
-    except ValueError as e:
-        raise CalibrationError(str(e)) from None
+        return self.save(sensor, calibrate(frames, base=base, sensor_id=sensor, ground=ground,
+                                           background=background, kind=kind, profile=profile, **params))

@@ -19,19 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.background import BeamBackground, VoxelBackground
 from calibration.errors import CalibrationError
-from calibration.ground import estimate_ground
+from calibration.policy import BACKGROUND_KINDS, calibrate_session
 from calibration.segment import SegmentConfig, Segmenter
 from calibration.store import Calibration, atomic_write
 from model.sensor import SensorSpec
 
 
 class Session:
-    """The parts of a session file calibration uses (``sim.session_file.SessionFile`` checks them)."""
+    """The parts of a session file calibration uses (``formats.session_file.SessionFile`` checks them)."""
 
     def __init__(self, path: str | Path):
-        from sim.session_file import SessionFile, SessionFileError
+        from formats.session_file import SessionFile, SessionFileError
 
         try:
             sf = SessionFile.load(path)
@@ -86,25 +85,6 @@ def true_floor(session: Session) -> tuple[np.ndarray, float] | None:
     return T[:3, :3].T @ np.array([0.0, 1.0, 0.0]), float(T[1, 3] - session.floor_y)
 
 
-def calibrate_session(
-    session: Session,
-    frames: range,
-    ground_frames: range | None = None,
-    *,
-    background: str = "beam",
-    sensor_id: str = "lidar0",
-    distance_threshold: float = 0.03,
-) -> Calibration:
-    ground_frames = frames if ground_frames is None else ground_frames
-    ground = estimate_ground([session.frame(i) for i in ground_frames], distance_threshold=distance_threshold)
-    empty = [session.frame(i) for i in frames]
-    model = BeamBackground(session.sensor) if background == "beam" else VoxelBackground()
-    calibration = Calibration(sensor_id=sensor_id, sensor=session.sensor)
-    calibration = calibration.with_ground(ground, distance_threshold=distance_threshold)
-    calibration = calibration.with_background(model.fit(empty))
-    return calibration.with_parameters(segment={})
-
-
 def cmd_calibrate(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="movin calibrate", description="Ground plane and empty-room background from a session."
@@ -113,7 +93,9 @@ def cmd_calibrate(argv: list[str]) -> int:
     parser.add_argument("-o", "--output", required=True, help="calibration .json to write")
     parser.add_argument("--frames", help="empty frames a:b for the background (default: the session's empty frames)")
     parser.add_argument("--ground-frames", help="frames a:b for the ground plane (default: --frames)")
-    parser.add_argument("--background", choices=("beam", "voxel"), default="beam")
+    parser.add_argument("--background", choices=BACKGROUND_KINDS, default="auto",
+                        help="background model (calibration.policy; auto: per beam for a grid, spherical bins "
+                        "otherwise, from the session's sensor profile)")
     parser.add_argument("--sensor-id", default="lidar0")
     parser.add_argument("--distance-threshold", type=float, default=0.03, help="RANSAC inlier distance, m")
     args = parser.parse_args(argv)
@@ -122,8 +104,8 @@ def cmd_calibrate(argv: list[str]) -> int:
         frames = parse_frames(args.frames, session.n_frames, range(session.empty_frames))
         ground_frames = parse_frames(args.ground_frames, session.n_frames, frames)
         calibration = calibrate_session(
-            session, frames, ground_frames, background=args.background, sensor_id=args.sensor_id,
-            distance_threshold=args.distance_threshold,
+            [session.frame(i) for i in frames], session.file, ground_frames=[session.frame(i) for i in ground_frames],
+            kind=args.background, sensor_id=args.sensor_id, distance_threshold=args.distance_threshold,
         )
         calibration.save(args.output)
     except CalibrationError as e:
@@ -139,7 +121,8 @@ def cmd_calibrate(argv: list[str]) -> int:
         normal, height = truth
         angle = np.rad2deg(np.arccos(np.clip(normal @ g.plane[:3], -1.0, 1.0)))
         print(f"vs simulator truth: normal error {angle:.3f}°, height error {(g.height - height) * 100:+.2f} cm")
-    print(f"background: {args.background} model from {len(frames)} frames ({frames.start}:{frames.stop})")
+    kind = calibration.parameters.get("background", {}).get("kind", args.background)
+    print(f"background: {kind} model from {len(frames)} frames ({frames.start}:{frames.stop})")
     print(f"wrote {args.output}")
     return 0
 

@@ -21,7 +21,7 @@ returns the segmenter examined (all of them, unless a dense frame was thinned:
 where the performer (the median horizontal range of the true person returns) is 2-5 m away;
 person detections in the empty frames are counted separately.
 
-``--sensor`` picks the simulated sensor (``sim.profiles``; default the ML-X), at its own rate:
+``--sensor`` picks the simulated sensor (``formats.profiles``; default the ML-X), at its own rate:
 the window is ``--max-frames`` frames at 20 Hz, as many seconds at the sensor's rate, and range
 noise is drawn around the profile's (2/3 to 4/3 of it). ``--background`` picks the background
 model: auto (per beam for the ML-X grid, spherical bins for any other pattern), beam or spherical.
@@ -101,8 +101,8 @@ def evaluate_session(
     index: int, *, seed: int = 0, empty: int = 10, max_frames: int = 200, clutter: bool = False,
     profile: str = "mlx", background: str = "auto",
 ) -> dict:
-    from calibration.spherical import calibrate_for_profile, ground_for_profile
-    from sim.profiles import get_profile
+    from calibration.policy import calibrate, ground_for_profile
+    from formats.profiles import get_profile
     from sim.session import simulate_session
 
     profile = get_profile(profile)
@@ -127,7 +127,7 @@ def evaluate_session(
         session = simulate_session(
             motion, seed=sim_seed, empty_frames=empty, body="random", room="random", profile=profile, **mount
         )
-    from sim.session_file import SessionFile
+    from formats.session_file import SessionFile
 
     sf = SessionFile(session)
     frames = sf.frames()
@@ -151,7 +151,7 @@ def evaluate_session(
     row["normal_deg"], row["height_cm"] = _floor_errors(ground_person, s_up_true, height_true)
     row["person_points_in_ground_frames"] = int(sum(truth_frames[i].sum() for i in with_person))
 
-    calibration = calibrate_for_profile(frames[:empty], profile, background=background)
+    calibration = calibrate(frames[:empty], profile=profile, kind=background)
     calibration = calibration.with_ground(ground_person)
     segmenter = Segmenter(calibration)
     tp = fp = fn = truth_all = 0
@@ -272,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-frames", type=int, default=200, help="clip frames per session (20 Hz)")
     parser.add_argument("--clutter", action="store_true",
                         help="stand a tall box right beside each performer's area (harder for precision)")
-    parser.add_argument("--sensor", default="mlx", metavar="PROFILE", help="sensor profile (sim.profiles; default mlx)")
+    parser.add_argument("--sensor", default="mlx", metavar="PROFILE",
+                        help="sensor profile (formats.profiles; default mlx)")
     parser.add_argument("--background", default="auto", choices=("auto", "beam", "spherical"),
                         help="background model (auto: per beam for a grid, spherical bins otherwise)")
     parser.add_argument("--out", default="out/calibration_eval.json", help="JSON report to write (out/ is git-ignored)")

@@ -29,16 +29,14 @@ otherwise, sized by ``calibration.spherical.for_pattern`` from the profile or th
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from calibration.background import _finite, _frames_list
 from calibration.errors import CalibrationError
+from calibration.frames import finite_rows, frames_list
 from model.sensor import SensorSpec
 
-BACKGROUND_KINDS = ("auto", "beam", "voxel", "spherical")
 NEIGHBOURS = 48  # enough to reach the next ring of a pattern 10x denser along its rings (VLP-16)
 SECTOR = np.tan(np.radians(30.0))  # a neighbour within 30 degrees of the azimuth (elevation) line
 MAX_SAMPLE = 20_000  # returns of a frame the spacing is measured on (a depth frame has 100,000)
@@ -52,7 +50,7 @@ CHECK_FRAMES = 4  # frames the repeat and grid checks read (a depth camera's fra
 @dataclass(frozen=True)
 class EstimatedPattern:
     """A scan pattern read off empty-room frames: what ``for_pattern`` and ``segment_parameters``
-    read of a ``sim.profiles.SensorProfile`` (spacing, time variation, minimum range)."""
+    read of a ``formats.profiles.SensorProfile`` (spacing, time variation, minimum range)."""
 
     az_spacing_deg: float
     el_spacing_deg: float
@@ -71,7 +69,7 @@ class EstimatedPattern:
 def _angles_deg(s_points: np.ndarray, min_range: float) -> np.ndarray:
     """(M, 2) azimuth, elevation (degrees) of the measured returns of (N, 3) points."""
     p = np.asarray(s_points, dtype=np.float64)
-    p = p[_finite(p)]
+    p = p[finite_rows(p)]
     r = np.linalg.norm(p, axis=1)
     p, r = p[r > min_range], r[r > min_range]
     az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
@@ -120,7 +118,7 @@ def frame_spacing_deg(s_points: np.ndarray, *, min_range: float = 0.1, seed: int
 
 def repeats(frames, spacing_deg: float, *, min_range: float = 0.1) -> bool:
     """Whether consecutive frames fire along the same rays (see the module docstring)."""
-    frames = _frames_list(frames)[:CHECK_FRAMES]
+    frames = frames_list(frames)[:CHECK_FRAMES]
     if len(frames) < 2:
         return True  # one frame cannot tell; a fixed pattern is the cautious reading of it
     tolerance = np.radians(REPEAT_TOLERANCE * spacing_deg)
@@ -139,7 +137,7 @@ def coverage_spacing_deg(frames, cell_deg: float, *, min_range: float = 0.1) -> 
     has to itself, sqrt(field of view / returns a frame), the field of view (square degrees of
     azimuth x elevation, as ``SensorProfile.angular_spacing_deg`` counts it) being the
     ``cell_deg`` cells any of the frames hit."""
-    angles = [_angles_deg(f, min_range) for f in _frames_list(frames)]
+    angles = [_angles_deg(f, min_range) for f in frames_list(frames)]
     cells = np.unique(np.floor(np.concatenate(angles) / cell_deg).astype(np.int64), axis=0)
     returns = float(np.mean([len(a) for a in angles]))
     return float(np.sqrt(len(cells) * cell_deg**2 / max(returns, 1.0)))
@@ -153,8 +151,8 @@ def estimate_pattern(frames, *, min_range: float = 0.1) -> EstimatedPattern:
     from place to place: ``coverage_spacing_deg`` on cells of the larger gap (twice that for one
     frame, whose cells would otherwise be left empty by chance), the same in both directions.
     """
-    frames = _frames_list(frames)
-    counts = [int(_finite(f).sum()) for f in frames]
+    frames = frames_list(frames)
+    counts = [int(finite_rows(f).sum()) for f in frames]
     az, el = frame_spacing_deg(frames[int(np.argmax(counts))], min_range=min_range)
     if repeats(frames, min(az, el), min_range=min_range):
         return EstimatedPattern(az, el, time_varying=False, min_range=min_range)
@@ -168,8 +166,8 @@ def on_grid(frames, spec: SensorSpec) -> bool:
     directions = spec.beam_directions()
     width = np.radians(min(spec.h_fov_deg / spec.cols, spec.v_fov_deg / spec.rows))
     on = total = 0
-    for f in _frames_list(frames)[:CHECK_FRAMES]:
-        p = f[_finite(f)]
+    for f in frames_list(frames)[:CHECK_FRAMES]:
+        p = f[finite_rows(f)]
         r = np.linalg.norm(p, axis=1)
         p, r = p[r > spec.min_range], r[r > spec.min_range]
         beam = spec.beam_index(p)
@@ -178,48 +176,3 @@ def on_grid(frames, spec: SensorSpec) -> bool:
         on += int((np.arccos(np.clip(cos, -1.0, 1.0)) <= GRID_TOLERANCE * width).sum())
         total += len(p)
     return total > 0 and on >= GRID_FRACTION * total
-
-
-@dataclass(frozen=True)
-class BackgroundChoice:
-    """What ``choose_background`` picked: an unfitted ``model``, the ``pattern`` it was sized for
-    (a profile or an ``EstimatedPattern``; None for the per-beam and voxel models) and ``record``,
-    the calibration's ``parameters.background`` section (``{"requested", "kind", ...}``)."""
-
-    model: Any
-    pattern: Any
-    record: dict
-
-
-def choose_background(frames, kind: str, *, spec: SensorSpec, profile: Any = None) -> BackgroundChoice:
-    """The background model of ``kind`` for these empty-room frames (each (N, 3) sensor points).
-
-    kind: ``auto`` (the per-beam model when the sensor is a fixed grid matching ``spec``, spherical
-    bins otherwise), ``beam`` (refused for a profile that is no grid), ``voxel`` or ``spherical``. profile: the sensor's
-    ``sim.profiles.SensorProfile`` when it said which it is (the choice and the bins come from it),
-    else None (they come from the frames: ``on_grid``, ``estimate_pattern``).
-    """
-    from calibration.background import BeamBackground, VoxelBackground
-    from calibration.spherical import for_pattern
-
-    if kind not in BACKGROUND_KINDS:
-        raise CalibrationError(f"background kind {kind!r} is not one of {', '.join(BACKGROUND_KINDS)}")
-    told = "profile" if profile is not None else "frames"
-    if kind == "beam":
-        if profile is not None and profile.pattern != "grid":  # as calibrate_for_profile refuses it
-            raise CalibrationError(f"the per-beam background needs a fixed beam grid; sensor profile "
-                                   f"{profile.name!r} is a {profile.pattern} pattern (use kind auto or spherical)")
-        return BackgroundChoice(BeamBackground(spec), None, {"requested": kind, "kind": "beam"})
-    if kind == "voxel":
-        return BackgroundChoice(VoxelBackground(), None, {"requested": kind, "kind": "voxel"})
-    if kind == "auto":
-        grid = (profile.pattern == "grid" and profile.spec() == spec) if profile is not None else on_grid(frames, spec)
-        if grid:
-            return BackgroundChoice(BeamBackground(spec), None,
-                                    {"requested": kind, "kind": "beam", "pattern_from": told})
-    pattern = profile if profile is not None else estimate_pattern(frames, min_range=spec.min_range)
-    model = for_pattern(pattern)
-    az, el = pattern.angular_spacing_deg()
-    return BackgroundChoice(model, pattern, {
-        "requested": kind, "kind": "spherical", "pattern_from": told, "pattern": str(pattern.pattern),
-        "spacing_deg": [float(az), float(el)], "az_bin_deg": model.az_bin_deg, "el_bin_deg": model.el_bin_deg})

@@ -39,8 +39,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from calibration.background import squared_ranges
 from calibration.errors import CalibrationError
+from calibration.frames import squared_ranges
 from calibration.thinning import in_wedge, stride, wedge_normals
 
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)

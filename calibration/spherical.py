@@ -49,8 +49,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from calibration.background import _as_points, _check_keys, _finite, _frames_list
 from calibration.errors import CalibrationError
+from calibration.frames import as_points, check_keys, finite_rows, frames_list
 from model.angles import atan2
 
 BIN_FACTOR = 0.75
@@ -124,8 +124,8 @@ class SphericalBackground:
 
     def fit(self, frames) -> SphericalBackground:
         """Fit on a list of empty frames, each (N, 3) sensor-frame points."""
-        frames = _frames_list(frames)
-        merged = np.concatenate([f[_finite(f)] for f in frames], axis=0)
+        frames = frames_list(frames)
+        merged = np.concatenate([f[finite_rows(f)] for f in frames], axis=0)
         row, col, r = self._bins(merged)
         keep = r > self.min_range
         row, col, r = row[keep], col[keep], r[keep]
@@ -235,8 +235,8 @@ class SphericalBackground:
         """``foreground_mask`` in float64, one obvious step at a time (the tests' reference)."""
         if not self.fitted:
             raise CalibrationError("SphericalBackground.foreground_mask called before fit")
-        s_points = _as_points(s_points, "frame")
-        ok = _finite(s_points)
+        s_points = as_points(s_points, "frame")
+        ok = finite_rows(s_points)
         mask = np.zeros(len(s_points), dtype=bool)
         if not ok.any():
             return mask
@@ -276,7 +276,7 @@ class SphericalBackground:
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> SphericalBackground:
-        _check_keys(arrays, ("range", "spread", "window", "params", "room_points"), "spherical background")
+        check_keys(arrays, ("range", "spread", "window", "params", "room_points"), "spherical background")
         params = np.asarray(arrays["params"], dtype=np.float64)
         if params.shape != (11,):
             raise CalibrationError(f"spherical background params have shape {params.shape}, expected (11,)")
@@ -321,7 +321,7 @@ def voxel_means(points: np.ndarray, voxel: float, max_points: int) -> tuple[floa
 
 
 def for_pattern(profile, **params) -> SphericalBackground:
-    """An unfitted background with bins for a scan pattern (``sim.profiles.SensorProfile`` or any
+    """An unfitted background with bins for a scan pattern (``formats.profiles.SensorProfile`` or any
     object with ``angular_spacing_deg()``, ``time_varying`` and ``min_range``).
 
     Fixed patterns: bins one ray apart. Non-repeating ones: three quarters of a frame's spacing,
@@ -338,126 +338,3 @@ def for_pattern(profile, **params) -> SphericalBackground:
         params.setdefault("spread_k", 1.0)
     params.setdefault("min_range", profile.min_range)
     return SphericalBackground(az_bin_deg=max(az, 0.05), el_bin_deg=max(el, 0.05), **params)
-
-
-def calibrate_session(frames, session=None):
-    """Ground + background of empty-room ``frames`` of a simulated session (a
-    ``sim.session_file.SessionFile``, or None): with the background its own profile needs when it
-    names one (``calibrate_for_profile``), else the per-beam model of its sensor spec (files from
-    before profiles, the ML-X)."""
-    if session is not None and "sensor_profile" in session:
-        from sim.profiles import session_profile
-
-        return calibrate_for_profile(frames, session_profile(session.arrays))
-    from calibration.store import calibrate_empty_room
-
-    return calibrate_empty_room(frames, session.sensor if session is not None else None)
-
-
-def calibrate_for_profile(frames, profile, *, background: str = "auto", **ground_params):
-    """Ground + background of a sensor profile from its empty-room frames -> ``Calibration``.
-
-    background "auto": the per-beam model for a fixed ``grid`` (the ML-X), spherical bins for every
-    other pattern; "beam" or "spherical" to choose. The profile's name goes into the calibration's
-    parameters (``{"sensor_profile": {"name": ...}}``), so it travels with it into recordings.
-    """
-    from calibration.store import Calibration
-
-    if background not in ("auto", "beam", "spherical"):
-        raise CalibrationError(f"background must be 'auto', 'beam' or 'spherical', got {background!r}")
-    if background == "beam" and profile.pattern != "grid":
-        raise CalibrationError(f"the per-beam background needs a fixed beam grid; {profile.name!r} is a "
-                               f"{profile.pattern} pattern")
-    use_beam = background == "beam" or (background == "auto" and profile.pattern == "grid")
-    parameters = {"sensor_profile": {"name": profile.name}}
-    segment = segment_parameters(profile)
-    if segment:
-        parameters["segment"] = segment
-    from calibration.background import BeamBackground
-
-    spec = profile.spec()
-    model = BeamBackground(spec) if use_beam else for_pattern(profile)
-    ground = ground_for_profile(frames, profile, **ground_params)
-    return Calibration(sensor=spec).with_ground(ground).with_background(model.fit(frames)).with_parameters(
-        **parameters)
-
-
-def mean_frame(frames) -> np.ndarray:
-    """One frame (M, 3) float32 of a fixed pattern's frames taken ray by ray: each direction's
-    median range (the same pixel or beam returns along the same ray every frame, so F frames cut
-    the range noise by about sqrt(F); the median, not the mean, so a person crossing a ray in a
-    few of the frames does not drag it off the floor)."""
-    p = np.concatenate([f[_finite(f)] for f in _frames_list(frames)]).astype(np.float64)
-    r = np.linalg.norm(p, axis=1)
-    keep = r > 0
-    p, r = p[keep], r[keep]
-    d = p / r[:, None]
-    _, ray = np.unique(np.round(d * 2e4).astype(np.int64), axis=0, return_inverse=True)  # 0.003 deg
-    ray = ray.ravel()
-    order = np.lexsort((r, ray))
-    ray, r, d = ray[order], r[order], d[order]
-    starts = np.flatnonzero(np.r_[True, ray[1:] != ray[:-1]])
-    counts = np.diff(np.r_[starts, len(ray)])
-    lo, hi = starts + (counts - 1) // 2, starts + counts // 2  # the middle one or two
-    median_r = 0.5 * (r[lo] + r[hi])
-    return (d[lo] * median_r[:, None]).astype(np.float32)
-
-
-def ground_for_profile(frames, profile, **ground_params):
-    """``estimate_ground`` for a profile: a fixed pattern other than the ML-X grid (rings, depth
-    pixels) is reduced to its ray-by-ray median first (``mean_frame``). A depth camera's floor 4-6 m away is
-    8-18 cm noisy (2 % at 4 m); averaged over 10 frames, its plane comes out within 0.02 degrees
-    and 0.1 cm where the raw frames gave up to 1.3 degrees and 9 cm. The ML-X keeps its tuned raw
-    estimate; the Mid-360 never fires a ray twice. A profile whose noise grows with range (the
-    depth cameras) has its plane refined with each ray weighted by its noise (``range_std``,
-    ``range_std_quadratic`` of ``estimate_ground``): orthogonal least squares let the far floor's
-    noise tilt the D455's plane by 0.35 degrees and move it 1.2 cm."""
-    from calibration.ground import estimate_ground
-
-    if getattr(profile, "range_std_quadratic", 0.0) > 0:
-        # noise that grows with range (a depth camera's): each ray weighed by its noise
-        # (calibration.ground.refine_plane_rays); a constant noise keeps orthogonal least squares
-        ground_params.setdefault("range_std", profile.range_std)
-        ground_params.setdefault("range_std_quadratic", profile.range_std_quadratic)
-    if profile.pattern in ("rings", "pinhole"):
-        try:
-            return estimate_ground([mean_frame(frames)], **ground_params)
-        except CalibrationError:
-            # One point a ray can leave too few on a floor seen only far away (a VLP-16 level at
-            # 1.6 m meets the floor beyond 6 m, with its lowest ring): the frames as they are.
-            pass
-    return estimate_ground(frames, **ground_params)
-
-
-DEFAULT_EPS = 0.15  # calibration.segment.SegmentConfig.eps, m
-SPARSE_DEG = 0.9  # a pattern whose rays are farther apart than this (degrees) is sparse
-NOISY_AT_4M = 0.04  # m: a pattern whose range noise at 4 m is above this regrows the person
-
-
-def segment_parameters(profile) -> dict:
-    """Segmentation parameters a pattern needs beyond the defaults (tuned on the ML-X's 0.63
-    degree grid), else none.
-
-    Sparse (rays more than 0.9 degrees apart: a VLP-16's 2 degree rings, a Mid-360's 1 degree
-    frame): DBSCAN's neighbourhood grows to 3 ray spacings at 5 m (at most 30 cm; with 15 cm the
-    person falls apart ring by ring), and a cluster of 8 returns may be a person (a Mid-360 sees
-    40-70 returns on a person 4.5 m away, so an arm is a handful).
-
-    Noisy (range noise above ``NOISY_AT_4M`` at 4 m: the D455's 2 %): the returns within
-    ``regrow_radius`` = that noise of the person join it (``Segmenter._regrow``): the background
-    margin, two noise widths, hides the lower legs against the floor behind them.
-    """
-    params: dict = {}
-    spacing = max(profile.angular_spacing_deg())
-    if spacing > SPARSE_DEG:
-        params.update(eps=float(np.clip(3.0 * 5.0 * np.radians(spacing), DEFAULT_EPS, 0.3)), min_cluster_points=8)
-    # a pattern estimated from frames (calibration.pattern.EstimatedPattern) has no noise model
-    noise = float(profile.range_noise_std(4.0)) if hasattr(profile, "range_noise_std") else 0.0
-    if noise > NOISY_AT_4M:
-        params["regrow_radius"] = round(min(noise, 0.1), 3)
-    return params
-
-
-def segment_eps(profile) -> float:
-    """DBSCAN's neighbourhood (m) ``calibrate_for_profile`` gives a pattern."""
-    return float(segment_parameters(profile).get("eps", DEFAULT_EPS))

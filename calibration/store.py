@@ -40,9 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.background import BeamBackground, VoxelBackground, background_from_arrays
+from calibration.background import BeamBackground, VoxelBackground
 from calibration.errors import CalibrationError
-from calibration.ground import GroundEstimate, estimate_ground
+from calibration.ground import GroundEstimate
+from calibration.spherical import SphericalBackground
 from model.sensor import SensorSpec
 
 FORMAT = "movin-calibration"
@@ -70,7 +71,7 @@ class Calibration:
     sensor_id: str = "lidar0"
     T_world_sensor: np.ndarray = field(default_factory=default_transform)
     ground: GroundEstimate | None = None
-    background: BeamBackground | VoxelBackground | None = None
+    background: BeamBackground | VoxelBackground | SphericalBackground | None = None
     sensor: SensorSpec = field(default_factory=SensorSpec)
     parameters: dict = field(default_factory=dict)
     created: str = field(default_factory=_now)
@@ -88,7 +89,7 @@ class Calibration:
             created=_now(),
         )
 
-    def with_background(self, background: BeamBackground | VoxelBackground | None) -> Calibration:
+    def with_background(self, background: BeamBackground | VoxelBackground | SphericalBackground | None) -> Calibration:
         return dataclasses.replace(self, background=background, created=_now())
 
     def with_parameters(self, **sections: dict) -> Calibration:
@@ -431,17 +432,15 @@ def _check_background_arrays(arrays: dict) -> None:
                                    f"must be finite and in [{lo:g}, {hi:g}]")
 
 
-def calibrate_empty_room(frames, spec: SensorSpec | None = None, *, background=None, parameters: dict | None = None,
-                         **ground_params) -> Calibration:
-    """Ground plane + background from empty-room frames (each (N, 3) sensor points): what the REST
-    calls do live, and what offline runs (dataset, infer, evaluate, bench) use.
-
-    background: an unfitted background model to fit (default: the per-beam one of ``spec``; for a
-    sensor that is not a fixed grid, ``calibration.spherical.for_pattern(profile)``).
-    parameters: sections for ``Calibration.parameters`` (e.g. ``{"sensor_profile": "mid360"}``).
-    """
-    spec = spec or SensorSpec()
-    ground = estimate_ground(frames, **ground_params)
-    background = BeamBackground(spec) if background is None else background
-    calibration = Calibration(sensor=spec).with_ground(ground).with_background(background.fit(frames))
-    return calibration.with_parameters(**parameters) if parameters else calibration
+def background_from_arrays(arrays: dict, spec: SensorSpec | None = None):
+    """Rebuild a ``BeamBackground``, ``VoxelBackground`` or ``SphericalBackground`` from ``to_arrays``."""
+    if "kind" not in arrays:
+        raise CalibrationError("background arrays have no 'kind'")
+    kind = str(np.asarray(arrays["kind"]))
+    if kind == "beam":
+        return BeamBackground.from_arrays(arrays, spec)
+    if kind == "voxel":
+        return VoxelBackground.from_arrays(arrays)
+    if kind == "spherical":
+        return SphericalBackground.from_arrays(arrays)
+    raise CalibrationError(f"unknown background kind {kind!r}, expected 'beam', 'voxel' or 'spherical'")

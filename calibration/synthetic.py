@@ -131,7 +131,7 @@ def _ray_ellipsoid(g_origin, g_dirs, e: Ellipsoid) -> np.ndarray:
 
 
 class ProfileFrame:
-    """One frame of a scan pattern (a ``sim.profiles.SensorProfile``, any pattern) as the sensor
+    """One frame of a scan pattern (a ``formats.profiles.SensorProfile``, any pattern) as the sensor
     ``render`` casts: its rays for that frame and its range limits."""
 
     def __init__(self, profile, frame: int):

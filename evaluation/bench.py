@@ -84,9 +84,9 @@ def cmd_bench(argv: list[str]) -> int:
     ap.add_argument("--upsample", action="store_true",
                     help="also time the 60 Hz upsampler (tracker.upsample) on the tracker's poses, every method")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
-                    help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
+                    help="simulated sensor profile (formats.profiles; default mlx); --rate defaults to its rate")
     args = ap.parse_args(argv)
-    from sim.profiles import get_profile
+    from formats.profiles import get_profile
 
     profile = get_profile(args.sensor)
     if args.rate is None:
@@ -94,25 +94,20 @@ def cmd_bench(argv: list[str]) -> int:
     import torch  # `movin bench` runs with OMP_NUM_THREADS=1 unless set (server/cli.py)
 
     torch.set_num_threads(1)
-    from calibration.store import calibrate_empty_room
+    from calibration.policy import calibrate
+    from formats.session_file import SessionFile
     from model.bvh import read_bvh
     from model.runtime import PoseEstimator
     from model.smoothing import SmoothingConfig
     from sim.assets import demo_clip_path
     from sim.session import simulate_session
-    from sim.session_file import SessionFile
     from tracker import build_tracker
 
     motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
     session = SessionFile(simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance,
                                            profile=profile))
     frames = session.frames()
-    if profile.name == "mlx":
-        calibration = calibrate_empty_room(frames[:10])
-    else:
-        from calibration.spherical import calibrate_for_profile
-
-        calibration = calibrate_for_profile(frames[:10], profile)
+    calibration = calibrate(frames[:10], profile=profile)
     est = PoseEstimator.from_checkpoint(args.checkpoint, threads=1)
     clip = frames[10:]
     reps = [clip[i % len(clip)] for i in range(args.frames + WARM_UP)]

@@ -84,10 +84,10 @@ class SessionFrames:
 
 def calibrate_and_segment(session: dict, cfg: MovinConfig) -> SessionFrames:
     """The live calibration and segmentation of a simulated session (its arrays, read through the
-    one session-file reader, `sim.session_file.SessionFile`)."""
+    one session-file reader, `formats.session_file.SessionFile`)."""
+    from calibration.policy import calibrate_session
     from calibration.segment import Segmenter
-    from calibration.spherical import calibrate_session
-    from sim.session_file import SessionFile
+    from formats.session_file import SessionFile
 
     sf = session if isinstance(session, SessionFile) else SessionFile(session)
     frames = sf.frames()
@@ -169,8 +169,8 @@ def training_profile(name: str):
     gathers half a 10 Hz frame's returns: its pattern is sparser than live, never denser."""
     from dataclasses import replace
 
+    from formats.profiles import get_profile
     from model.runtime import HISTORY_RATE_HZ
-    from sim.profiles import get_profile
 
     return replace(get_profile(name), rate_hz=float(HISTORY_RATE_HZ))
 
@@ -178,9 +178,9 @@ def training_profile(name: str):
 def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig, *, mirror: bool = False,
                    speed: float = 1.0, profile: str | None = None) -> dict:
     """One simulated training session of ``clip`` -> the cache's arrays. profile: a sensor profile
-    name (``sim.profiles``) to see the clip through instead of the ML-X grid (its range noise
+    name (``formats.profiles``) to see the clip through instead of the ML-X grid (its range noise
     scales the drawn noise, which is the ML-X's, as ``sim.variations`` does)."""
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
     from sim.session import simulate_session
 
     motion = read_bvh(clip, fps=None if speed != 1.0 else 20)
@@ -215,7 +215,7 @@ def build_sequence(clip: Path, seed: int, body: str, cfg: MovinConfig, *, mirror
 
 def parse_profiles(text: str) -> list[str]:
     """``--profiles``: comma-separated profile names, or ``all`` -> the names, checked."""
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
 
     names = list(PROFILES) if text.strip() == "all" else [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in PROFILES]
@@ -245,7 +245,7 @@ def cmd_dataset(argv: list[str]) -> int:
                     help="mesh: skinned Anny bodies of the training draw (never the held-out phenotypes); "
                          "capsule: the capsule bodies of sim.body (the clip's own skeleton and random ones)")
     ap.add_argument("--profiles", default="mlx",
-                    help="sensor profiles (sim.profiles) the training sessions are drawn from, comma-separated, "
+                    help="sensor profiles (formats.profiles) the training sessions are drawn from, comma-separated, "
                          "or 'all'; each session's own draw (validation stays on the ML-X)")
     args = ap.parse_args(argv)
     profiles = parse_profiles(args.profiles)

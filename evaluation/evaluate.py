@@ -34,15 +34,15 @@ def prepare_clip(clip, *, seed: int, max_frames: int = 0, body: str = "original"
 
     body: the performer ("original": the clip's own; "random": capsules drawn from the seed; "mesh",
     "mesh-test": a skinned body of the training draw or of the held-out phenotypes, from the seed).
-    profile: the simulated sensor (`sim.profiles`; default mlx), at its own rate: the clip is
+    profile: the simulated sensor (`formats.profiles`; default mlx), at its own rate: the clip is
     resampled to it, and `max_frames` counts 20 Hz frames (the same seconds at any rate).
     """
+    from calibration.policy import calibrate
     from calibration.segment import Segmenter
-    from calibration.store import calibrate_empty_room
+    from formats.profiles import get_profile
+    from formats.session_file import SessionFile
     from model.bvh import read_bvh
-    from sim.profiles import get_profile
     from sim.session import simulate_session
-    from sim.session_file import SessionFile
 
     profile = get_profile(profile)
     motion = clip if not isinstance(clip, str | Path) else read_bvh(clip, fps=profile.rate_hz)
@@ -51,12 +51,7 @@ def prepare_clip(clip, *, seed: int, max_frames: int = 0, body: str = "original"
     session = SessionFile(simulate_session(motion, seed=seed, empty_frames=10, body=body, profile=profile))
     frames = session.frames()
     n_empty = session.empty_frames
-    if profile.name == "mlx":
-        calibration = calibrate_empty_room(frames[:n_empty])
-    else:
-        from calibration.spherical import calibrate_for_profile
-
-        calibration = calibrate_for_profile(frames[:n_empty], profile)
+    calibration = calibrate(frames[:n_empty], profile=profile)
     T_clip_cal = session.T_world_sensor @ np.linalg.inv(calibration.T_world_sensor)
     gt = {
         "positions": session["gt_joint_positions"][n_empty:],
@@ -200,9 +195,9 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--json", help="write the metrics as JSON here")
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
-                    help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
+                    help="simulated sensor profile (formats.profiles; default mlx), at its own rate")
     args = ap.parse_args(argv)
-    from sim.profiles import get_profile
+    from formats.profiles import get_profile
 
     profile = get_profile(args.sensor)
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
@@ -255,7 +250,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     rows = {row: acc.result() | {"frames_without_pose": missing[row], "frames_total": total}
             for row, acc in accs.items()}
     print(format_table(rows))
-    from evaluation.live_val import group_errors
+    from model.metrics import group_errors
 
     for row, r in rows.items():
         groups = group_errors(r)

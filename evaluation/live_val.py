@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.metrics import group_errors
+
 REPO = Path(__file__).resolve().parents[1]
 SIDES = (("style", "val"), ("clip", "val"))
 KEYS = ("joint_pos_cm", "pelvis_pos_cm", "pelvis_rot_deg", "contact_acc_pct", "jitter_ratio", "joint_rot_deg")
@@ -84,22 +86,6 @@ def score_side(estimator, prepared: list[dict], *, ik: bool = False, smoothing=N
         pred = res["pred"]["row"]
         acc.add(pred, {**res["gt"], "valid": np.isfinite(pred["root"]).all(axis=1)})
     return acc.result()
-
-
-GROUPS = {
-    "arms": ("Shoulder_L", "UpperArm_L", "LowerArm_L", "Hand_L", "Shoulder_R", "UpperArm_R", "LowerArm_R", "Hand_R"),
-    "legs": ("UpperLeg_L", "LowerLeg_L", "Foot_L", "Toes_L", "UpperLeg_R", "LowerLeg_R", "Foot_R", "Toes_R"),
-    "trunk": ("Spine", "Chest", "Neck", "Head"),
-}
-
-
-def group_errors(result: dict, key: str = "pos_cm") -> dict[str, float]:
-    """Mean per-joint error of each joint group (arms, legs, trunk) from a metrics result."""
-    pj = result.get("per_joint")
-    if not pj or key not in pj:
-        return {}
-    err = dict(zip(pj["names"], pj[key]))
-    return {g: float(np.mean([err[n] for n in names if n in err])) for g, names in GROUPS.items()}
 
 
 class LiveValidator:

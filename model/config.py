@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
+import model.records as records
 from model.skeleton import BANDAI_JOINTS
 
 # Local features cover every joint but the static `joint_Root` and the pelvis (which the global
@@ -49,9 +50,6 @@ class MovinConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> MovinConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"MovinConfig: unknown keys {sorted(unknown)}")
-        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**data)
+        if isinstance(data, dict):
+            data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return records.from_dict(cls, data)

@@ -365,3 +365,19 @@ def plot_per_joint(rows: dict[str, dict], path: str | Path, *, key: str = "pos_c
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+GROUPS = {
+    "arms": ("Shoulder_L", "UpperArm_L", "LowerArm_L", "Hand_L", "Shoulder_R", "UpperArm_R", "LowerArm_R", "Hand_R"),
+    "legs": ("UpperLeg_L", "LowerLeg_L", "Foot_L", "Toes_L", "UpperLeg_R", "LowerLeg_R", "Foot_R", "Toes_R"),
+    "trunk": ("Spine", "Chest", "Neck", "Head"),
+}
+
+
+def group_errors(result: dict, key: str = "pos_cm") -> dict[str, float]:
+    """Mean per-joint error of each joint group (arms, legs, trunk) from a metrics result."""
+    pj = result.get("per_joint")
+    if not pj or key not in pj:
+        return {}
+    err = dict(zip(pj["names"], pj[key]))
+    return {g: float(np.mean([err[n] for n in names if n in err])) for g, names in GROUPS.items()}

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+import model.records as records
 from model.angles import atan2
 
 
@@ -73,8 +74,4 @@ class SensorSpec:
 
     @classmethod
     def from_json(cls, text: str) -> SensorSpec:
-        data = json.loads(text)
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"SensorSpec: unknown keys {sorted(unknown)}")
-        return cls(**data)
+        return records.from_json(cls, text)

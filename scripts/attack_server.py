@@ -63,7 +63,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import bench_server  # noqa: E402
 from bench_server import free_port, pace, sim_frames  # noqa: E402
 
-from server.protocol import encode_lidar_frame  # noqa: E402
+from formats.protocol import encode_lidar_frame  # noqa: E402
 
 TOKEN = "attack-s3cret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

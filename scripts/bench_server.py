@@ -35,7 +35,7 @@ from websockets.asyncio.client import connect
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from server.protocol import decode_message, encode_lidar_frame  # noqa: E402
+from formats.protocol import decode_message, encode_lidar_frame  # noqa: E402
 
 RATE_HZ = 20.0
 EMPTY = 20

@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from bench_server import Server, calibrate, sim_frames  # noqa: E402
 
-from server.protocol import decode_message, encode_lidar_frame  # noqa: E402
+from formats.protocol import decode_message, encode_lidar_frame  # noqa: E402
 
 RATE_HZ = 20.0
 HALF_FRAME = 0.5 / RATE_HZ  # the capture's middle, before its end

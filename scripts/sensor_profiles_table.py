@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from sim.profiles import PROFILES
+from formats.profiles import PROFILES
 
 TARGETS = {"normal_deg": 0.5, "height_cm": 1.0, "precision": 0.98, "recall": 0.95, "mjpe_ratio": 1.25, "bench_ms": 5.0}
 

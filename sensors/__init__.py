@@ -1,15 +1,13 @@
 """Sensors in: devices and recordings as frames of points in the sensor frame (``sensors.base``).
 
-``open_source("ros:run.bag#/points")`` opens any SOURCE string of ``sensors.registry.SCHEMES``;
-the same strings work in ``movin serve --source``, ``movin infer`` and ``movin send``
-(docs/sensors.md). This package sits below the server: it imports nothing of ``server`` or FastAPI
-(``sensors.send``, the ``movin send`` command, uses the wire encoder of ``server.protocol``).
+``open_source("ros:run.bag#/points")`` opens any SOURCE string (``formats.sources.SCHEMES``, which
+also holds the parser and ``SourceError``); the same strings work in ``movin serve --source``,
+``movin infer`` and ``movin send`` (docs/sensors.md). This package sits below the server and
+imports nothing of it or of FastAPI (``sensors.send``, the ``movin send`` command, speaks the wire
+protocol of ``formats.protocol``).
 """
 
-from sensors.base import MissingExtra, SensorFrame, Source, SourceError, SourceStats
-from sensors.registry import SCHEMES, Scheme, is_source, open_source, parse_source, skip_malformed
+from sensors.base import SensorFrame, Source, SourceStats, skip_malformed
+from sensors.registry import open_source
 
-__all__ = [
-    "SCHEMES", "MissingExtra", "Scheme", "SensorFrame", "Source", "SourceError", "SourceStats", "is_source",
-    "open_source", "parse_source", "skip_malformed",
-]
+__all__ = ["SensorFrame", "Source", "SourceStats", "open_source", "skip_malformed"]

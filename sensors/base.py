@@ -15,19 +15,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-
-class SourceError(ValueError):
-    """A SOURCE that cannot be opened; the message names it and why (a missing extra included)."""
-
-
-class MissingExtra(SourceError):
-    """The vendor library a source needs is not installed; the message names the pip extra."""
-
-    def __init__(self, source: str, module: str, extra: str) -> None:
-        super().__init__(f"{source}: needs the Python package {module!r}, which is not installed; "
-                         f"install it with: pip install -e \".[{extra}]\" (or \".[sensors]\" for all)")
-        self.module = module
-        self.extra = extra
+MAX_NOTES = 5  # malformed reasons kept in SourceStats.notes
 
 
 @dataclass(frozen=True)
@@ -58,3 +46,10 @@ class Source(Protocol):
     def frames(self) -> Iterator[SensorFrame]: ...
 
     def close(self) -> None: ...
+
+
+def skip_malformed(stats: SourceStats, reason: str) -> None:
+    """Count one malformed packet or message; keep the first few reasons for the log."""
+    stats.malformed += 1
+    if len(stats.notes) < MAX_NOTES:
+        stats.notes.append(reason)

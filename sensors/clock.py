@@ -26,8 +26,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from sensors.base import SensorFrame, Source, SourceStats
-from sensors.registry import skip_malformed
+from sensors.base import SensorFrame, Source, SourceStats, skip_malformed
 
 DEFAULT_TOLERANCE_S = 1.0
 

@@ -44,7 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sensors.base import SensorFrame, SourceError, SourceStats
+from formats.sources import SourceError
+from sensors.base import SensorFrame, SourceStats
 from sensors.pcap import UdpPacket, UdpReceiver, read_udp
 
 POINT_PORT = 56301  # Mid-360 host point-data port

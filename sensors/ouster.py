@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sensors.base import MissingExtra, SensorFrame, SourceError, SourceStats
+from formats.sources import MissingExtra, SourceError
+from sensors.base import SensorFrame, SourceStats
 from sensors.pcap import PcapStats, read_udp
 
 LIDAR_PORT = 7502

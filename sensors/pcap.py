@@ -26,7 +26,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from sensors.base import SourceError
+from formats.sources import SourceError
 
 LINKTYPE_NULL = 0  # BSD loopback: 4-byte host-order address family
 LINKTYPE_ETHERNET = 1

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sensors.base import SensorFrame, SourceError, SourceStats
-from sensors.registry import skip_malformed
+from formats.sources import SourceError
+from sensors.base import SensorFrame, SourceStats, skip_malformed
 
 SUFFIXES = (".pcd", ".ply")
 SIDECARS = ("timestamps.txt", "timestamps.csv")

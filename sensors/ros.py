@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sensors.base import SensorFrame, SourceError, SourceStats
-from sensors.registry import require, skip_malformed
+from formats.sources import SourceError
+from sensors.base import SensorFrame, SourceStats, skip_malformed
+from sensors.registry import require
 
 EXTRA = "ros"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"

@@ -2,7 +2,7 @@
 
 Run on the machine the sensor is plugged into. It opens SOURCE (``sensors.open_source``), streams
 each frame to the server's ingest ``/ws/lidar/NAME`` as one binary ``MOVL`` message
-(docs/protocol.md; the encoder is ``server.protocol.encode_lidar_frame``, which imports no
+(docs/protocol.md; the encoder is ``formats.protocol.encode_lidar_frame``, which imports no
 FastAPI) and prints a rate line every ``--report`` seconds: frames/s, points/frame, dropped.
 
 - Files (and the simulator) are paced by their own timestamps and stamped with this machine's
@@ -39,14 +39,15 @@ import socket
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import quote
 
 import numpy as np
 
-from sensors.base import SensorFrame, SourceError, SourceStats
+from formats.protocol import SENSOR_NAME, encode_lidar_frame, valid_sensor_name
+from formats.queues import DropQueue
+from formats.sources import SourceError
 
 QUEUE_FRAMES = 2
 BACKOFF_S = 0.25
@@ -74,48 +75,6 @@ class SendStats:
     dropped: int = 0  # frames read from the source but never sent (queue full, no connection)
     reconnects: int = 0
     server_errors: int = 0  # error messages the server answered with
-
-
-class DropOldest:
-    """A small frame queue between the source thread and the sender; ``put`` never blocks."""
-
-    def __init__(self, size: int) -> None:
-        self._items: deque = deque()
-        self._size = size
-        self._cond = threading.Condition()
-        self.dropped = 0
-        self.closed = False
-
-    def put(self, item) -> None:
-        with self._cond:
-            if len(self._items) >= self._size:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self._cond.notify()
-
-    def get(self, timeout: float):
-        """The oldest item, or None after ``timeout`` s (or when closed and empty)."""
-        with self._cond:
-            if not self._items and not self.closed:
-                self._cond.wait(timeout)
-            return self._items.popleft() if self._items else None
-
-    def clear(self) -> int:
-        with self._cond:
-            n = len(self._items)
-            self._items.clear()
-            self.dropped += n
-            return n
-
-    def close(self) -> None:
-        with self._cond:
-            self.closed = True
-            self._cond.notify_all()
-
-    def drained(self) -> bool:
-        with self._cond:
-            return self.closed and not self._items
 
 
 class Backoff:
@@ -181,7 +140,7 @@ class Sender:
         self.print = print_fn or (lambda line: print(line, flush=True))
         self.clock = clock
         self.stats = SendStats()
-        self.queue = DropOldest(QUEUE_FRAMES)
+        self.queue: DropQueue[tuple[float, np.ndarray]] = DropQueue(QUEUE_FRAMES)
         self._stop = threading.Event()
         self._reader_error: BaseException | None = None
         self._connected = False
@@ -348,7 +307,6 @@ class Sender:
         return signal.signal(signal.SIGINT, interrupt)
 
     def _stream(self, ws) -> None:
-        from server.protocol import encode_lidar_frame
 
         last_report = self.clock()
         while not self._done():
@@ -404,7 +362,7 @@ class Sender:
     def _done(self) -> bool:
         if self._stop.is_set() or (self.max_frames and self.stats.sent >= self.max_frames):
             return True
-        return self.queue.drained()
+        return self.queue.drained
 
     def report(self, final: bool = False) -> str:
         now = self.clock()
@@ -439,44 +397,9 @@ def ingest_url(url: str, sensor: str, profile: str | None = None) -> str:
     return f"{base}{'&' if '?' in base else '?'}profile={quote(profile, safe='')}"
 
 
-def _is_recording(spec: str) -> bool:
-    return spec.startswith("replay:") and spec.endswith(".mcap")
-
-
-class RecordingSource:
-    """A MOVIN recording's raw frames (``server.recorder``, which sits above ``sensors``, so the
-    command layer opens it) as a file source."""
-
-    live = False
-    rate_hz = 20.0
-
-    def __init__(self, path: str, name: str) -> None:
-        from server.recorder import RecordingError, iter_recording_frames, read_recording
-
-        self.name, self.path, self.stats = name, path, SourceStats()
-        self._iter = iter_recording_frames
-        try:
-            read_recording(path, points=False)
-        except (RecordingError, OSError, ValueError) as e:
-            raise SourceError(f"{name}: {e}") from None
-
-    def frames(self):
-        for timestamp, points in self._iter(self.path):
-            self.stats.packets += 1
-            self.stats.frames += 1
-            yield SensorFrame(points, float(timestamp))
-
-    def close(self) -> None:
-        pass
-
-
-def _recording(arg: str, name: str) -> RecordingSource:
-    return RecordingSource(arg, name)
-
-
 def send_parser() -> argparse.ArgumentParser:
-    from sensors.registry import SCHEMES
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
+    from formats.sources import SCHEMES
 
     ap = argparse.ArgumentParser(
         prog="movin send", description="Stream a sensor (or a recording) to a MOVIN server's ingest.",
@@ -487,7 +410,7 @@ def send_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sensor", required=True, help="sensor name on the server (letters, digits, _ . -)")
     ap.add_argument("--token", default=None, help="the server's MOVIN_TOKEN (default: $MOVIN_TOKEN)")
     ap.add_argument("--profile", default=None, choices=list(PROFILES), help="the sensor's scan pattern "
-                    "(sim.profiles), so the server's calibration fits a background for it (default: the "
+                    "(formats.profiles), so the server's calibration fits a background for it (default: the "
                     "source's own, sim: its profile; else none, and the server reads it off the frames)")
     ap.add_argument("--frames", type=int, default=0, help="stop after this many frames sent (0: until the "
                     "source ends)")
@@ -505,13 +428,11 @@ def cmd_send(argv: list[str]) -> int:
     except ValueError as e:
         print(f"movin send: {e}", file=sys.stderr)
         return 2
-    from server.settings import SENSOR_NAME, valid_sensor_name
-
     if not valid_sensor_name(args.sensor):
         print(f"movin send: --sensor {args.sensor!r} does not match {SENSOR_NAME}", file=sys.stderr)
         return 2
     try:
-        source = open_source(args.source, opener=_recording if _is_recording(args.source) else None)
+        source = open_source(args.source)
     except SourceError as e:
         print(f"movin send: {e}", file=sys.stderr)
         return 2

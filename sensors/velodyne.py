@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sensors.base import SensorFrame, SourceError, SourceStats
+from formats.sources import SourceError
+from sensors.base import SensorFrame, SourceStats
 from sensors.pcap import PcapStats, UdpPacket, UdpReceiver, read_udp
 
 DATA_PORT = 2368

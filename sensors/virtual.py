@@ -10,7 +10,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from sensors.base import SensorFrame, SourceError, SourceStats
+from formats.sources import SourceError
+from sensors.base import SensorFrame, SourceStats
 
 EMPTY_FRAMES = 20  # one second of empty room before the clip
 
@@ -39,6 +40,10 @@ class VirtualSource:
     def n_frames(self) -> int | None:
         """Frames in one pass (None when it loops)."""
         return self.lidar.n_frames
+
+    def play_once(self) -> None:
+        """Play the empty room and the clip once, then end (before ``frames()``; ``movin infer``)."""
+        self.lidar.loop = False
 
     def frames(self) -> Iterator[SensorFrame]:
         for timestamp, points in self.lidar.frames():

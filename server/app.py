@@ -35,8 +35,10 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
-from calibration.calibrator import resolve_profile
 from calibration.errors import CalibrationError
+from calibration.policy import resolve_profile
+from formats.protocol import PROTOCOL_VERSION, SENSOR_NAME, skeleton_message, valid_sensor_name
+from formats.recording import RecordingError, describe_error
 from server import ingest, storage, stream, validation
 from server.auth import authorize_websocket, require_token
 from server.display import DisplayStreams
@@ -44,10 +46,8 @@ from server.errors import Conflict, Failed, InsufficientStorage, NotFound, stora
 from server.hub import Hub
 from server.limits import RequestGuard, body_limits
 from server.metrics import Metrics, labels
-from server.protocol import PROTOCOL_VERSION, skeleton_message
-from server.recorder import RecordingError, describe_error
 from server.session import InvalidTransition, Session, SessionBusy, SessionState
-from server.settings import SENSOR_NAME, Settings, valid_sensor_name
+from server.settings import Settings
 from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
 from tracker.upsample import DEFAULT_METHOD, make_forecaster, make_upsampler
 

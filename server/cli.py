@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("evaluation.dataset", "Build the training cache from BVH clips."),
     "train": ("evaluation.train_cli", "Train the MOVIN model."),
     "send": ("sensors.send", "Stream a sensor or a recording to a server's ingest (docs/sensors.md)."),
-    "infer": ("server.offline", "Run the live tracker offline on a session, recording or source, write BVH."),
+    "infer": ("evaluation.infer", "Run the live tracker offline on a session, recording or source, write BVH."),
     "evaluate": ("evaluation.evaluate", "Evaluate on the test split; tables like the paper's."),
     "bench": ("evaluation.bench", "Per-stage latency percentiles of the live tracker."),
 }

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from server.queues import AsyncDropQueue
+from formats.queues import AsyncDropQueue
 from tracker import FrameResult
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,7 @@ class Hub:
     # --- the skeleton every pose refers to ------------------------------------------------------
 
     def set_skeleton_message(self, message: dict[str, Any]) -> None:
-        """Set the ``{"type": "skeleton", ...}`` message (server.protocol.skeleton_message)."""
+        """Set the ``{"type": "skeleton", ...}`` message (formats.protocol.skeleton_message)."""
         self._skeleton_message = message
 
     def skeleton_message(self) -> dict[str, Any]:
@@ -109,7 +109,7 @@ class Hub:
 
 class AsyncQueueSubscriber:
     """Bridges the pipeline thread to one asyncio consumer with a bounded drop-oldest queue
-    (``server.queues.AsyncDropQueue``).
+    (``formats.queues.AsyncDropQueue``).
 
     ``offer`` (any thread) queues and wakes the consumer; when ``maxsize`` results are waiting,
     the oldest is discarded and ``dropped`` counts it. ``await get()`` (the loop's thread)

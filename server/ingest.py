@@ -1,6 +1,6 @@
 """``WS /ws/lidar/{sensor}``: one connection of a sensor driver, from socket to session queue.
 
-Per message: rate limit (a token bucket per connection), decode (``server.protocol``: binary
+Per message: rate limit (a token bucket per connection), decode (``formats.protocol``: binary
 ``MOVL`` or JSON text; large JSON frames are decoded on a worker thread so the event loop keeps
 serving the other sensors), submit to the session. JSON costs some 40 ms of CPU per MB, most of it
 holding the interpreter in one C call, which starves the other sessions' threads: a JSON frame over
@@ -38,8 +38,8 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
+from formats.protocol import ProtocolError, decode_lidar_frame, decode_lidar_json
 from server.metrics import labels
-from server.protocol import ProtocolError, decode_lidar_frame, decode_lidar_json
 
 CLOSE_SUPERSEDED = 4409  # another connection took over this sensor
 CLOSE_TRY_AGAIN = 1013
@@ -111,7 +111,7 @@ async def send_error(websocket: WebSocket, message: str, **extra: Any) -> None:
 
 
 async def run_ingest(websocket: WebSocket, server: Any, sensor: str, *, profile: str | None = None) -> None:
-    """Serve one accepted ingest connection until it closes. ``profile``: the ``sim.profiles`` name
+    """Serve one accepted ingest connection until it closes. ``profile``: the ``formats.profiles`` name
     the driver said its sensor is (validated by the caller), or None; the session keeps it."""
     settings = server.settings
     try:

@@ -13,7 +13,7 @@
 Writes (start, stop, delete) need the server token when one is set. ``Recordings`` raises the
 domain errors of ``server.errors`` (and ``RecordingError`` for a file it cannot export); the app
 maps them to HTTP statuses. Files live in
-``Settings.recordings_dir`` as ``{id}.mcap`` (see ``server.recorder`` for the layout); a BVH
+``Settings.recordings_dir`` as ``{id}.mcap`` (see ``formats.recording`` for the layout); a BVH
 export is cached beside it as ``{id}.bvh``. Files a killed server left torn are repaired in the
 background at start-up, and are listed and exported meanwhile all the same.
 
@@ -40,20 +40,20 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.concurrency import run_in_threadpool
 
-from server.auth import require_token
-from server.errors import Conflict, Failed, InsufficientStorage, NotFound, storage_error
-from server.metrics import labels
-from server.recorder import (
+from formats.protocol import SENSOR_NAME
+from formats.recording import (
     Recorder,
     RecordingError,
     RecordingState,
     describe_error,
-    export_bvh,
     is_complete,
     read_recording,
     repair_recording,
 )
-from server.settings import SENSOR_NAME
+from server.auth import require_token
+from server.errors import Conflict, Failed, InsufficientStorage, NotFound, storage_error
+from server.export import export_bvh
+from server.metrics import labels
 from server.storage import free_bytes, human_bytes
 
 log = logging.getLogger(__name__)

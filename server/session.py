@@ -12,7 +12,7 @@ States (``SessionState``)::
 Frames come in from the event loop (``submit``) or a source thread; the worker thread steps the
 sensor's ``tracker.LiveTracker`` off the event loop and publishes each ``FrameResult`` to the hub.
 When the tracker falls behind, ``submit`` drops the oldest waiting frame and counts it
-(``server.queues.DropQueue``). ``tracking`` and ``lost`` follow the tracker's lost/found rule; the
+(``formats.queues.DropQueue``). ``tracking`` and ``lost`` follow the tracker's lost/found rule; the
 session adds only the thread, the queue, the calibration captures and the outputs.
 """
 
@@ -30,9 +30,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from formats.queues import DropQueue
 from server.hub import Hub
 from server.metrics import Metrics, labels
-from server.queues import DropQueue
 from tracker import LiveTracker
 
 if TYPE_CHECKING:  # both load Open3D; the app imports them when it first needs them
@@ -159,7 +159,7 @@ class Session:
         self._last_job: CaptureJob | None = None
         self._thread: threading.Thread | None = None
         self.source: str | None = None  # "websocket", "sim:...", ...: who feeds frames
-        self.profile: str | None = None  # the sim.profiles name its feeder gave (None: read off the frames)
+        self.profile: str | None = None  # the formats.profiles name its feeder gave (None: read off the frames)
         self.ingest_owner: object | None = None
         self.frames_in = 0
         self.frames_rejected = 0  # refused at ingest: malformed or over the rate limit

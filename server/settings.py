@@ -18,19 +18,14 @@ from typing import Any
 
 import tomllib
 
+from formats.protocol import SENSOR_NAME, valid_sensor_name
+from formats.sources import NONE, is_source
 from tracker.live import LOST_AFTER
-
-SENSOR_NAME = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$"
-_SENSOR_RE = re.compile(SENSOR_NAME)
 
 
 def default_data_dir() -> Path:
     base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
     return Path(base) / "movin"
-
-
-def valid_sensor_name(name: str) -> bool:
-    return bool(_SENSOR_RE.match(name))
 
 
 @dataclass(frozen=True)
@@ -46,7 +41,7 @@ class Settings:
     vmc_rate: int = 20  # 20: one VMC frame per sensor frame; 60: the display-rate stream (server.display)
     # Ingest limits.
     max_message_bytes: int = 4 * 1024 * 1024  # one WebSocket message; larger closes with 1009
-    max_points: int = 100_000  # per frame (= server.protocol.DEFAULT_MAX_POINTS, docs/protocol.md)
+    max_points: int = 100_000  # per frame (= formats.protocol.DEFAULT_MAX_POINTS, docs/protocol.md)
     max_ingest_hz: float = 60.0  # per connection, 3x the sensor's rate
     ingest_burst: int = 20
     max_json_bytes: int = 1024 * 1024  # one JSON ingest frame; larger ones are answered unparsed (send MOVL)
@@ -86,7 +81,7 @@ class Settings:
             raise ValueError(f"Settings: port must be 0..65535, got {self.port}")
         if not valid_sensor_name(self.source_sensor):
             raise ValueError(f"Settings: source_sensor {self.source_sensor!r} does not match {SENSOR_NAME}")
-        if not (self.source == "none" or self.source.startswith(("sim:", "replay:")) or _is_sensor_source(self.source)):
+        if self.source != NONE and not is_source(self.source):
             raise ValueError(f"Settings: source must be none, sim:CLIP.bvh, replay:FILE or a sensor SOURCE "
                              f"(docs/sensors.md), got {self.source!r}")
         for name in ("max_message_bytes", "max_points", "ingest_burst", "session_queue", "client_queue",
@@ -127,12 +122,6 @@ class Settings:
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)
-
-
-def _is_sensor_source(spec: str) -> bool:
-    from sensors.registry import is_source
-
-    return is_source(spec)
 
 
 def parse_host_port(text: str, *, default_port: int) -> tuple[str, int]:

@@ -2,7 +2,7 @@
 
 Without ``rate`` a client gets one pose per processed frame, as every client always has. ``rate=60``
 gives the display-rate stream (``server.display``: the poses upsampled to 60 Hz, flagged as
-predicted); ``rate=20`` the sensor's own poses. Both are *stamped* (``server.protocol``'s
+predicted); ``rate=20`` the sensor's own poses. Both are *stamped* (``formats.protocol``'s
 ``stamped_pose_message``: binary type 3, JSON with extra keys): the server's wall-clock times and
 the frame each pose was made from.
 
@@ -32,11 +32,11 @@ from typing import Any
 
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from formats.protocol import encode_binary, encode_json, encode_stamped_binary, pose_message, stamped_pose_message
 from server.display import RATES, DisplayPose, wall_times
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.limits import ClientStalled, close_stalled, send_within
 from server.metrics import labels
-from server.protocol import encode_binary, encode_json, encode_stamped_binary, pose_message, stamped_pose_message
 
 FORMATS = ("json", "binary")
 CLOSE_UNSUPPORTED = 1003

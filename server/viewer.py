@@ -48,9 +48,10 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from formats.protocol import SENSOR_NAME, valid_sensor_name
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.limits import ClientStalled, close_stalled, send_within
-from server.settings import SENSOR_NAME, Settings, valid_sensor_name
+from server.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ A frame is split over as many bundles as it takes to keep every datagram under
 ``MAX_DATAGRAM`` bytes (two for the 21 bones).
 
 ``VmcSender.offer`` runs on the pipeline thread: it only puts the newest pose into a one-slot
-mailbox (``server.queues.DropQueue(1)``: an older pose not yet sent is replaced and counted in
+mailbox (``formats.queues.DropQueue(1)``: an older pose not yet sent is replaced and counted in
 ``dropped``); encoding and
 ``sendto`` run on the sender's own thread, so a slow or absent receiver never stalls the pipeline.
 """
@@ -37,10 +37,10 @@ import numpy as np
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
+from formats.queues import DropQueue
 from model.pose import PoseFrame
 from model.rotations import quat_apply, quat_inv, quat_mul
 from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotations
-from server.queues import DropQueue
 
 if TYPE_CHECKING:
     from server.display import DisplayStreams

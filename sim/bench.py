@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="every sensor profile, capsule body against mesh body, in one run (one JSON line each)")
     args = ap.parse_args(argv)
     if args.compare:
-        from sim.profiles import PROFILES
+        from formats.profiles import PROFILES
 
         for name in PROFILES:
             for body in ("random", "mesh"):

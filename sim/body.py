@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import ConvexHull
 
+import model.records as records
 from model.bvh import Motion
 from model.kinematics import forward_kinematics
 from model.pose import local_translations
@@ -85,11 +86,7 @@ class BodyShape:
 
     @classmethod
     def from_json(cls, text: str) -> BodyShape:
-        data = json.loads(text)
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"BodyShape: unknown keys {sorted(unknown)}")
-        return cls(**data)
+        return records.from_json(cls, text)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Simulate a LiDAR session from a BVH clip (default: the paper's 56x192 solid-state "
                     "sensor at 20 Hz; --sensor for another scan pattern).",
     )
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
 
     ap.add_argument("--sensor", default="mlx", choices=tuple(PROFILES), metavar="PROFILE",
                     help=f"sensor profile: {', '.join(PROFILES)} (default mlx; docs/simulator.md)")
@@ -102,8 +102,8 @@ def cmd_simulate(argv: list[str]) -> int:
             raise ValueError("nothing to write: give -o SESSION.npz, --gt-bvh GT.bvh and/or --preview PNG")
         if not Path(args.clip).is_file():
             raise ValueError(f"no BVH clip at {args.clip!r}")
+        from formats.session_file import SessionFile
         from sim.session import Rig, save_session, session_arrays
-        from sim.session_file import SessionFile
 
         rig = Rig(
             args.clip, seed=args.seed, empty_frames=args.empty_frames, body=args.body,

@@ -351,7 +351,7 @@ class VirtualLidarSensor:
 
 
 class ProfileLidarSensor:
-    """A mounted sensor of any scan pattern (`sim.profiles.SensorProfile`) in a static room.
+    """A mounted sensor of any scan pattern (`formats.profiles.SensorProfile`) in a static room.
 
     The same contract as `VirtualLidarSensor` (`scan(pose, rng, frame)` gives one frame's
     returns), for patterns that are not the ML-X grid: spinning rings, depth-camera pixels, and

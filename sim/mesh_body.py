@@ -34,12 +34,13 @@ shell over the scalp. See docs/simulator.md for the draw.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+import model.records as records
 from model.bvh import Motion
 from model.kinematics import forward_kinematics
 from model.pose import local_translations
@@ -237,11 +238,7 @@ class Phenotype:
 
     @classmethod
     def from_dict(cls, data: dict) -> Phenotype:
-        data = {k: v for k, v in data.items() if k not in ("kind", "stature")}
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"Phenotype: unknown keys {sorted(unknown)}")
-        return cls(**data)
+        return records.from_dict(cls, data, ignore=("kind", "stature"))
 
     @classmethod
     def parse(cls, text: str) -> Phenotype:

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from formats.profiles import session_profile
 from model.sensor import SensorSpec
 from model.skeleton import bandai_skeleton
-from sim.profiles import session_profile
 from sim.room import Room
 
 
@@ -34,7 +34,7 @@ def render_preview(session: dict, frame: int, path: str | Path, *, max_backgroun
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sim.session_file import SessionFile
+    from formats.session_file import SessionFile
 
     sf = SessionFile(session)
     n_frames = sf.n_frames

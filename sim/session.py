@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from formats.profiles import SensorProfile, get_profile, grid_profile
+from formats.session_file import SessionFile
 from model.bvh import Motion, read_bvh
 from model.rotations import matrix_from_quat
 from model.sensor import SensorSpec
@@ -22,9 +24,7 @@ from model.skeleton import BANDAI_JOINTS
 from sim.body import BodyMesh, BodyShape, body_motion, build_body, estimate_floor, fold_root, reference_pose
 from sim.lidar import LidarNoise, Mount, Scan, make_sensor
 from sim.mesh_body import MeshBody, Phenotype, body_from_spec, build_mesh_body, mesh_body_motion
-from sim.profiles import SensorProfile, get_profile, grid_profile
 from sim.room import Room, floor_only, random_room
-from sim.session_file import SessionFile
 
 # Foot contact rule (see docs/session-format.md): a foot is planted when its ankle or its toe is
 # within CONTACT_HEIGHT of its standing height above the floor and that joint moves slower than
@@ -188,7 +188,7 @@ class Rig:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         if isinstance(empty_frames, bool) or not isinstance(empty_frames, (int, np.integer)) or empty_frames < 0:
             raise ValueError(f"empty_frames must be a non-negative integer, got {empty_frames!r}")
-        # The sensor: a named profile (sim.profiles), or the ML-X grid of `spec` (the default).
+        # The sensor: a named profile (formats.profiles), or the ML-X grid of `spec` (the default).
         if profile is not None and spec is not None:
             raise ValueError("give the sensor as profile= or as spec=, not both")
         self.profile = get_profile(profile) if profile is not None else grid_profile(spec or SensorSpec())
@@ -353,7 +353,7 @@ def simulate_session(
     (`sim.mesh_body`). heading_deg None: drawn
     from the seed. room: "random" (from the seed), "floor" (a floor only), "none" or a Room.
     Everything random comes from `seed`, so a session is reproducible. profile: a sensor profile
-    name (`sim.profiles.PROFILES`) or profile; default the ML-X grid (`spec`). noise_std, dropout
+    name (`formats.profiles.PROFILES`) or profile; default the ML-X grid (`spec`). noise_std, dropout
     None: the profile's.
     """
     rig = Rig(motion, seed=seed, empty_frames=empty_frames, body=body, sensor_height=sensor_height,
@@ -410,7 +410,7 @@ def session_arrays(rig: Rig) -> dict[str, np.ndarray]:
 
 
 def save_session(path: str | Path, session: dict[str, np.ndarray]) -> None:
-    """Write a session dict as an uncompressed .npz (``sim.session_file.SessionFile``, checked first)."""
+    """Write a session dict as an uncompressed .npz (``formats.session_file.SessionFile``, checked first)."""
     SessionFile(session).save(path)
 
 

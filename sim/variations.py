@@ -26,7 +26,7 @@ def dataset_variations(rng: np.random.Generator, profile=None) -> dict:
     """Keyword arguments for `simulate_session`: seed, body (a random BodyShape), mount, noise, room.
 
     The heading is left to the seed (so a long walk never passes through the sensor) and the
-    room is "random" (drawn from the seed as well). profile: a sensor profile (`sim.profiles`
+    room is "random" (drawn from the seed as well). profile: a sensor profile (`formats.profiles`
     name or profile) to simulate instead of the ML-X; its range noise scales the drawn noise
     (the ranges above are the ML-X's 1.5 cm), and the draws are the same as without it.
     """
@@ -38,7 +38,7 @@ def dataset_variations(rng: np.random.Generator, profile=None) -> dict:
         **draw,
     }
     if profile is not None:
-        from sim.profiles import PROFILES, get_profile
+        from formats.profiles import PROFILES, get_profile
 
         profile = get_profile(profile)
         out["profile"] = profile.name

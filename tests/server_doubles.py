@@ -110,7 +110,7 @@ class Feeder:
     def _run(self) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        from server.protocol import encode_lidar_frame
+        from formats.protocol import encode_lidar_frame
 
         while not self._stop.is_set():
             try:

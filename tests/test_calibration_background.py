@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from calibration import synthetic as sy
-from calibration.background import BeamBackground, VoxelBackground, background_from_arrays
+from calibration.background import BeamBackground, VoxelBackground
 from calibration.errors import CalibrationError
+from calibration.store import background_from_arrays
 from model.sensor import SensorSpec
 
 SPEC = SensorSpec()

@@ -6,19 +6,19 @@ import pytest
 
 from calibration import synthetic as sy
 from calibration.background import BeamBackground, VoxelBackground
-from calibration.calibrator import Calibrator, resolve_profile
+from calibration.calibrator import Calibrator
 from calibration.errors import CalibrationError
 from calibration.pattern import (
     EstimatedPattern,
-    choose_background,
     estimate_pattern,
     frame_spacing_deg,
     on_grid,
     repeats,
 )
+from calibration.policy import choose_background, resolve_profile
 from calibration.spherical import SphericalBackground, for_pattern
+from formats.profiles import PROFILES
 from model.sensor import SensorSpec
-from sim.profiles import PROFILES
 
 ROOM = sy.Room(furniture=(sy.Box((0.8, 0.0, 2.2), (2.2, 0.74, 3.4)),))
 T = sy.sensor_transform(1.2, np.deg2rad(-10.0), np.deg2rad(2.0))

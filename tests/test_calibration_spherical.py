@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from calibration import synthetic as sy
-from calibration.background import background_from_arrays
 from calibration.errors import CalibrationError
-from calibration.spherical import SphericalBackground, calibrate_for_profile, for_pattern, segment_eps
-from calibration.store import Calibration
-from sim.profiles import get_profile
+from calibration.policy import calibrate, segment_eps
+from calibration.spherical import SphericalBackground, for_pattern
+from calibration.store import Calibration, background_from_arrays
+from formats.profiles import get_profile
 
 MID360 = get_profile("mid360")
 ROOM = sy.Room(
@@ -88,7 +88,7 @@ def test_round_trip_through_arrays_and_the_calibration_file(fitted, tmp_path):
     back = background_from_arrays(fitted.to_arrays())
     pts, _ = _render(50, [sy.person(0.0, 3.0)], seed=9)
     np.testing.assert_array_equal(back.foreground_mask(pts), fitted.foreground_mask(pts))
-    fresh = calibrate_for_profile([_render(k, seed=k)[0] for k in range(2)], MID360)
+    fresh = calibrate([_render(k, seed=k)[0] for k in range(2)], profile=MID360)
     assert fresh.parameters["sensor_profile"] == {"name": "mid360"}
     assert fresh.parameters["segment"]["eps"] == pytest.approx(segment_eps(MID360))
     assert fresh.background.to_arrays()["kind"] == "spherical"
@@ -108,7 +108,7 @@ def test_bad_parameters_and_arrays_are_refused(fitted):
     with pytest.raises(CalibrationError, match="window"):
         SphericalBackground.from_arrays({**arrays, "window": np.array([10_000, 0])})
     with pytest.raises(CalibrationError, match="fixed beam grid"):
-        calibrate_for_profile([_render(0)[0]], MID360, background="beam")
+        calibrate([_render(0)[0]], profile=MID360, kind="beam")
 
 
 def test_bins_and_clustering_radius_follow_the_pattern():
@@ -123,7 +123,8 @@ def test_bins_and_clustering_radius_follow_the_pattern():
 def test_a_noisy_depth_camera_floor_from_the_ray_by_ray_mean():
     """5 cm range noise on every pixel (a D455's at 3 m): the ten empty frames averaged pixel by
     pixel give the floor within the calibration targets (0.5 deg, 1 cm)."""
-    from calibration.spherical import ground_for_profile, mean_frame
+    from calibration.frames import mean_frame
+    from calibration.policy import ground_for_profile
 
     d455 = get_profile("d455")
     T_cam = sy.sensor_transform(1.4, np.deg2rad(-20.0), np.deg2rad(3.0))
@@ -142,7 +143,7 @@ def test_every_profile_sensor_passes_the_calibration_document_checks():
     import json
 
     from calibration.store import _sensor_from
-    from sim.profiles import PROFILES, get_profile
+    from formats.profiles import PROFILES, get_profile
 
     for name in PROFILES:
         spec = get_profile(name).spec()

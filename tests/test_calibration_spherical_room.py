@@ -13,10 +13,10 @@ from server_doubles import fake_factory
 
 from calibration.spherical import MAX_ROOM_POINTS, ROOM_DECIMALS, for_pattern, voxel_means
 from calibration.store import Calibration
+from formats.profiles import get_profile
 from server.app import create_app
 from server.main import ServerThread
 from server.settings import Settings
-from sim.profiles import get_profile
 
 MID360 = get_profile("mid360")
 

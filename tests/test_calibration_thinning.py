@@ -193,17 +193,17 @@ def test_d455_regrow_recovers_the_legs(monkeypatch):
     """A short simulated D455 session (its 2 % depth noise at 4 m): with the regrow its recall
     at 2-5 m meets the target, without it it does not (the lower legs against the floor)."""
     pytest.importorskip("sim.session")
-    import calibration.spherical as spherical
+    import calibration.policy as policy
     from calibration.evaluate import TARGETS, evaluate_session
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
 
-    assert spherical.segment_parameters(PROFILES["d455"])["regrow_radius"] > 0
-    assert all("regrow_radius" not in spherical.segment_parameters(p) for n, p in PROFILES.items() if n != "d455")
+    assert policy.segment_parameters(PROFILES["d455"])["regrow_radius"] > 0
+    assert all("regrow_radius" not in policy.segment_parameters(p) for n, p in PROFILES.items() if n != "d455")
     kwargs = dict(profile="d455", max_frames=20, empty=5)
     row = evaluate_session(1, **kwargs)
     assert row["frames_2_5m"] >= 20
     assert row["precision"] >= TARGETS["precision"] and row["recall"] >= TARGETS["recall"], row
-    monkeypatch.setattr(spherical, "NOISY_AT_4M", 1.0)  # no profile is noisy: no regrow
+    monkeypatch.setattr(policy, "NOISY_AT_4M", 1.0)  # no profile is noisy: no regrow
     plain = evaluate_session(1, **kwargs)
     assert plain["frames_2_5m"] == row["frames_2_5m"]
     assert plain["recall"] < TARGETS["recall"] and row["recall"] >= plain["recall"] + 0.03, (row, plain)

@@ -55,7 +55,7 @@ def test_build_sequence_through_another_sensor_profile(short_clip, profile):
 
 def test_dataset_profiles_option_names_what_is_wrong():
     from evaluation.dataset import parse_profiles
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
 
     assert parse_profiles("all") == list(PROFILES)
     assert parse_profiles("mlx, vlp16") == ["mlx", "vlp16"]
@@ -83,7 +83,7 @@ def test_infer_writes_one_frame_per_input_frame(short_clip, tmp_path):
     with np.load(session) as d:
         n_clip = len(d["timestamps"]) - int(d["empty_frames"])
     assert n_clip - 3 <= m.n_frames <= n_clip  # from the first frame with a person on
-    with pytest.raises(FileNotFoundError, match="no such session"):
+    with pytest.raises(ValueError, match="missing.npz.*no such file"):
         main(["infer", str(tmp_path / "missing.npz"), "-o", str(out), "--checkpoint", str(ck)])
 
 

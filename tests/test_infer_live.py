@@ -17,8 +17,8 @@ import threading
 import numpy as np
 import pytest
 
-from server.offline import cmd_infer, load_source, source_calibration
-from sim.session_file import SessionFile
+from evaluation.infer import cmd_infer, load_source, source_calibration
+from formats.session_file import SessionFile
 
 EMPTY = 10
 CUT = (range(12, 14), range(24, 30))  # clip frames with the person cut out

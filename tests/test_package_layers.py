@@ -1,15 +1,16 @@
-"""The package graph: each layer imports only the layers below it, and there is no cycle.
+"""The package graph: each layer imports only the layers below it, and there is no cycle, between
+packages or between the modules of one package.
 
-    core (model's numpy kinematics: skeleton, rotations, kinematics, bvh, pose, sensor, angles)
-      -> sim -> calibration          model (the network, runtime, smoothing, IK, metrics)
-         sim -> sensors (device and file drivers)
-           -> tracker (LiveTracker: calibration + model)
-                -> evaluation (evaluate, bench, the dataset builder)    server (app, sessions, outputs)
+    core (model's numpy kinematics: skeleton, rotations, kinematics, bvh, pose, sensor, angles, records)
+      -> formats (wire protocol, recordings, session file, sensor profiles, SOURCE strings, queues)
+        -> sim -> calibration          model (the network, runtime, smoothing, IK, metrics)
+           sim -> sensors (device and file drivers, movin send)
+             -> tracker (LiveTracker: calibration + model)
+                  -> evaluation (infer, evaluate, bench, the dataset builder)    server (app, sessions, outputs)
 
 Every ``import`` counts, the lazy ones inside functions and those under ``TYPE_CHECKING`` too
 (read with ``ast``, nothing is imported). ``server.cli`` names the commands' modules as strings for
-``importlib``: the command table, not an import. ``sensors.send`` is the ``movin send`` command, a
-client of the server's wire protocol: it sits in the command layer with the server.
+``importlib``: the command table, not an import. No module is exempt.
 """
 
 from __future__ import annotations
@@ -20,32 +21,26 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("model", "sim", "calibration", "sensors", "tracker", "evaluation", "server")
+PACKAGES = ("model", "formats", "sim", "calibration", "sensors", "tracker", "evaluation", "server")
 CORE = {"model.skeleton", "model.rotations", "model.kinematics", "model.bvh", "model.pose", "model.sensor",
-        "model.angles"}
+        "model.angles", "model.records"}
 
 # unit -> the units it may import (itself included)
 ALLOWED: dict[str, set[str]] = {
     "core": {"core"},
-    "sim": {"core", "sim"},
-    "calibration": {"core", "sim", "calibration"},  # calibration's own evaluation simulates scenes
-    "model": {"core", "model"},
-    "sensors": {"core", "sim", "sensors"},  # the virtual sensor plays the simulator
-    "tracker": {"core", "calibration", "model", "tracker"},
-    "evaluation": {"core", "sim", "calibration", "model", "tracker", "evaluation"},
-    "server": {"core", "sim", "calibration", "model", "sensors", "tracker", "server"},
+    "formats": {"core", "formats"},
+    "sim": {"core", "formats", "sim"},
+    "calibration": {"core", "formats", "sim", "calibration"},  # calibration's own evaluation simulates scenes
+    "model": {"core", "formats", "model"},
+    "sensors": {"core", "formats", "sim", "sensors"},  # the virtual sensor plays the simulator
+    "tracker": {"core", "formats", "calibration", "model", "tracker"},
+    "evaluation": {"core", "formats", "sim", "calibration", "model", "sensors", "tracker", "evaluation"},
+    "server": {"core", "formats", "sim", "calibration", "model", "sensors", "tracker", "server"},
 }
-COMMAND_MODULES = {"sensors.send": "server"}  # modules that belong to the command layer, wherever they sit
-
-# Known violations, (module, unit it imports). An entry that no longer happens fails the test: delete it.
-KNOWN_VIOLATIONS: set[tuple[str, str]] = set()
 
 
 def unit(module: str) -> str | None:
     """The layer a dotted module name belongs to, or None for third-party ones."""
-    for name, layer in COMMAND_MODULES.items():
-        if module == name or module.startswith(name + "."):
-            return layer
     top = module.split(".")[0]
     if top not in PACKAGES:
         return None
@@ -96,26 +91,20 @@ def graph() -> dict[str, dict[str, set[str]]]:
 
 
 def test_each_package_imports_only_downward():
-    bad, seen_known = [], set()
+    bad = []
     for module, edges in graph().items():
         own = unit(module)
         for target_unit, targets in edges.items():
-            if target_unit in ALLOWED[own]:
-                continue
-            if (module, target_unit) in KNOWN_VIOLATIONS:
-                seen_known.add((module, target_unit))
-                continue
-            bad.append(f"{module} ({own}) imports {sorted(targets)} ({target_unit})")
+            if target_unit not in ALLOWED[own]:
+                bad.append(f"{module} ({own}) imports {sorted(targets)} ({target_unit})")
     assert not bad, "imports against the layers:\n" + "\n".join(bad)
-    stale = KNOWN_VIOLATIONS - seen_known
-    assert not stale, f"known violations that are gone: delete {sorted(stale)} from KNOWN_VIOLATIONS"
 
 
-def test_the_unit_graph_has_no_cycle_but_the_known_one():
+def test_the_unit_graph_has_no_cycle():
     edges: dict[str, set[str]] = defaultdict(set)
     for module, targets in graph().items():
         for target_unit in targets:
-            if unit(module) != target_unit and (module, target_unit) not in KNOWN_VIOLATIONS:
+            if unit(module) != target_unit:
                 edges[unit(module)].add(target_unit)
     order, state = [], {}
 
@@ -131,7 +120,59 @@ def test_the_unit_graph_has_no_cycle_but_the_known_one():
 
     for u in ALLOWED:
         visit(u, ())
-    assert order.index("core") < order.index("tracker") < order.index("server")
+    assert order.index("core") < order.index("formats") < order.index("tracker") < order.index("server")
+
+
+def module_graph() -> dict[str, set[str]]:
+    """{module: the modules of the same package it imports} (``from pkg import module`` included)."""
+    modules = {module_name(path): path for package in PACKAGES for path in sorted((ROOT / package).rglob("*.py"))}
+    return {name: {t for t in imports(path) if t in modules and t != name and t.split(".")[0] == name.split(".")[0]}
+            for name, path in modules.items()}
+
+
+def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one node (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_cycle_between_the_modules_of_a_package():
+    found = cycles(module_graph())
+    assert not found, "modules that import each other (round a circle):\n" + "\n".join(" <-> ".join(c) for c in found)
+
+
+def test_the_cycle_check_finds_a_circle_of_three_and_none_in_a_chain():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
 
 
 def test_the_rule_sees_lazy_and_relative_imports(tmp_path, monkeypatch):

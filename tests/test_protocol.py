@@ -1,4 +1,4 @@
-"""Tests of server.protocol: ingest frames, stream messages, and the committed sample file.
+"""Tests of formats.protocol: ingest frames, stream messages, and the committed sample file.
 
 The sample (``tests/fixtures/pose_sample.bin`` + ``pose_sample.json`` + ``skeleton_sample.json``) is
 regenerated with ``python tests/test_protocol.py --write``; only do that for a deliberate protocol
@@ -18,7 +18,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.protocol import (  # noqa: E402
+from formats.protocol import (  # noqa: E402
     DEFAULT_MAX_POINTS,
     LIDAR_HEADER,
     MESSAGE_HEADER,

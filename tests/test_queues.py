@@ -1,4 +1,4 @@
-"""server.queues: the bounded drop-oldest queue, its counters and its asyncio bridge (counted, not timed)."""
+"""formats.queues: the bounded drop-oldest queue, its counters and its asyncio bridge (counted, not timed)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from server.queues import AsyncDropQueue, DropQueue
+from formats.queues import AsyncDropQueue, DropQueue
 
 
 def test_put_drops_the_oldest_and_counts_it():
@@ -55,3 +55,16 @@ def test_async_bridge_from_another_thread():
 
     got, after_close, dropped = asyncio.run(main())
     assert got == [7, 8, 9] and after_close is None and dropped == 7
+
+
+def test_clear_counts_what_it_discards_and_drained_waits_for_the_last_item():
+    q: DropQueue[int] = DropQueue(2)
+    for k in range(5):
+        q.put(k)
+    assert (q.get(0), q.dropped) == (3, 3)
+    q.put(5)
+    assert q.clear() == 2 and q.dropped == 5 and len(q) == 0
+    q.put(6)
+    q.close()
+    assert not q.drained  # closed, one item left
+    assert q.get(0) == 6 and q.drained and q.get(0) is None

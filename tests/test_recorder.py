@@ -15,24 +15,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.kinematics import forward_kinematics
-from model.pose import PoseFrame
-from model.rotations import quat_from_axis_angle, quat_mul
-from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotations
-from server.hub import FrameResult
-from server.recorder import (
+from formats.recording import (
     POINTS_TOPIC,
     Recorder,
     RecordingError,
     decode_point_cloud,
     encode_point_cloud,
-    export_bvh,
     is_complete,
     iter_recording_frames,
     read_recording,
-    recording_motion,
     repair_recording,
 )
+from model.kinematics import forward_kinematics
+from model.pose import PoseFrame
+from model.rotations import quat_from_axis_angle, quat_mul
+from model.skeleton import BANDAI_JOINTS, bandai_skeleton, bandai_tpose_rotations
+from server.export import export_bvh, recording_motion
+from server.hub import FrameResult
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -207,7 +206,7 @@ KILL_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {root!r})
     sys.path.insert(0, {tests!r})
     from test_recorder import make_frames
-    from server.recorder import Recorder
+    from formats.recording import Recorder
     frames = make_frames(400)
     rec = Recorder({path!r}, "demo")
     t0 = time.perf_counter()
@@ -326,7 +325,7 @@ class Feeder(threading.Thread):
     def run(self) -> None:
         from websockets.sync.client import connect
 
-        from server.protocol import encode_lidar_frame
+        from formats.protocol import encode_lidar_frame
 
         t0 = time.perf_counter()
         try:
@@ -582,9 +581,9 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
     """Record a take live, re-solve it with `movin infer`'s pipeline: the same poses to 1 mm."""
     import httpx
 
+    from evaluation.infer import infer, load_source, source_calibration
     from server.app import create_app
     from server.main import ServerThread
-    from server.offline import infer, load_source, source_calibration
     from server.settings import Settings
     from tests.server_doubles import scene
 

@@ -11,8 +11,9 @@ import zlib
 import numpy as np
 import pytest
 
+from formats.sources import SourceError
 from sensors import livox
-from sensors.base import SourceError, SourceStats
+from sensors.base import SourceStats
 from sensors.livox import (
     DATA_DUAL,
     DATA_HIGH,

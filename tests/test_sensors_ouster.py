@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formats.sources import MissingExtra, SourceError
 from sensors import ouster
-from sensors.base import MissingExtra, SourceError
 from sensors.ouster import LegacyPcapSource, decode_legacy, encode_legacy, parse_metadata
 from sensors.pcap import write_pcap
 

@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from sensors.base import SourceError
+from formats.sources import SourceError
 from sensors.pcap import PcapStats, UdpReceiver, read_frames, read_udp, udp_frames, write_pcap, write_pcapng
 
 PACKETS = [(1_700_000_000.123456789 + i * 0.01, bytes([i]) * (100 + i)) for i in range(5)]

@@ -7,7 +7,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from sensors import SourceError, open_source
+from formats.sources import SourceError
+from sensors import open_source
 
 
 def _write(path, points, ascii_=False):

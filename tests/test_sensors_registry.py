@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sensors
-from sensors import MissingExtra, SourceError, open_source
+from formats import sources
+from formats.sources import MissingExtra, SourceError
+from sensors import open_source
 from sensors.realsense import depth_to_points, stride_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,8 +24,8 @@ def test_unknown_schemes_list_the_known_ones():
         open_source("kinect:0")
     with pytest.raises(SourceError, match="unknown scheme"):
         open_source("run.bag")
-    assert sensors.is_source("ros:x.bag") and not sensors.is_source("session.npz")
-    assert not sensors.is_source("C:/data/x.npz")
+    assert sources.is_source("ros:x.bag") and not sources.is_source("session.npz")
+    assert not sources.is_source("C:/data/x.npz")
 
 
 def test_a_missing_vendor_library_names_the_extra(monkeypatch):
@@ -53,7 +54,7 @@ def test_a_module_whose_import_fails_on_a_vendor_library_fails_its_scheme_only(m
 
 
 def test_a_scheme_whose_module_is_absent_says_so(monkeypatch):
-    monkeypatch.setitem(sensors.registry.SCHEMES, "nope", sensors.Scheme("nope", "sensors.nope", None, "nope:X", ""))
+    monkeypatch.setitem(sources.SCHEMES, "nope", sources.Scheme("nope", "sensors.nope", None, "nope:X", ""))
     with pytest.raises(SourceError, match=r"the 'nope' source is not part of this build \(no module sensors.nope\)"):
         open_source("nope:x")
 
@@ -92,11 +93,51 @@ def test_replay_source_plays_a_session_file(tmp_path):
     assert [len(f.points) for f in got] == [4, 0, 6] and source.empty_frames == 1 and source.rate_hz == 10.0
     np.testing.assert_array_equal(got[2].points, points[4:])
     np.savez(tmp_path / "bad.npz", points=points)
-    with pytest.raises(SourceError, match=r"not a session file, missing keys \['frame_offsets', 'timestamps'\]"):
+    with pytest.raises(SourceError, match=r"missing keys \['frame_offsets'\] \(not a session file\)"):
         open_source(f"replay:{tmp_path / 'bad.npz'}")
-    with pytest.raises(SourceError, match=r"only session files \(.npz\)"):
-        (tmp_path / "r.mcap").write_bytes(b"")
+    (tmp_path / "r.mcap").write_bytes(b"")
+    with pytest.raises(SourceError, match=r"replay:.*r\.mcap: .*not an MCAP file|r\.mcap"):
         open_source(f"replay:{tmp_path / 'r.mcap'}")
+    with pytest.raises(SourceError, match=r"expected replay:SESSION.npz or replay:RECORDING.mcap"):
+        open_source(f"replay:{tmp_path / 'r.txt'}")
+
+
+def test_replay_source_plays_a_recording_with_its_calibration(tmp_path):
+    from formats.recording import Recorder
+
+    class Result:  # the fields a recorder reads of tracker.FrameResult
+        def __init__(self, seq, points):
+            self.sensor, self.seq, self.timestamp, self.s_points = "cam", seq, 10.0 + seq / 20, points
+            self.foreground = self.pose = self.calibration = None
+            self.state, self.latency_ms = "uncalibrated", {}
+
+    clouds = [np.full((3 + k, 3), k, np.float32) for k in range(4)]
+    recorder = Recorder(tmp_path / "r.mcap", "cam")
+    for k, c in enumerate(clouds):
+        recorder.offer(Result(k, c))
+    recorder.stop()
+    for spec in (f"replay:{tmp_path / 'r.mcap'}", str(tmp_path / "r.mcap")):
+        source = open_source(spec, paths=True)
+        got = list(source.frames())
+        assert [len(f.points) for f in got] == [3, 4, 5, 6] and source.calibration is None
+        assert [f.timestamp for f in got] == pytest.approx([10.0, 10.05, 10.1, 10.15])
+
+
+def test_one_parser_for_every_source_string():
+    spec = sources.parse_source("ros:run.bag#/points")
+    assert (spec.scheme.name, spec.arg, spec.text) == ("ros", "run.bag#/points", "ros:run.bag#/points")
+    assert not spec.is_recording
+    assert sources.parse_source("replay:take.mcap").is_recording
+    assert sources.parse_source("C:/data/x.npz", paths=True).scheme.name == "replay"  # a path, not scheme "C"
+    assert sources.parse_source("take.mcap", paths=True).arg == "take.mcap"
+    with pytest.raises(SourceError, match="unknown scheme 'C'"):
+        sources.parse_source("C:/data/x.npz")  # without paths, a path is not a SOURCE
+    with pytest.raises(SourceError, match="no such session or recording, and not a SOURCE"):
+        sources.parse_source("notes.txt", paths=True)
+    with pytest.raises(SourceError, match=r"expected sim:CLIP.bvh"):
+        sources.parse_source("sim:")
+    with pytest.raises(SourceError, match="non-empty string"):
+        sources.parse_source("  ")
 
 
 def test_depth_to_points_hand_made():

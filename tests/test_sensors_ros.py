@@ -12,7 +12,8 @@ from rosbags.rosbag2 import StoragePlugin  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from sensors import SourceError, open_source  # noqa: E402
+from formats.sources import SourceError  # noqa: E402
+from sensors import open_source  # noqa: E402
 from sensors.ros import decode_pointcloud2, write_bag  # noqa: E402
 
 MSGTYPE = "sensor_msgs/msg/PointCloud2"

@@ -25,11 +25,12 @@ import pytest
 from server_doubles import fake_factory
 from websockets.sync.client import connect
 
-from sensors.send import DropOldest, Sender, ingest_url
+from formats.sources import SourceError
+from sensors.send import Sender, ingest_url
 from server.app import create_app
 from server.main import ServerThread
 from server.settings import Settings
-from server.sources import SourceError, make_source
+from server.sources import make_source
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIP = ROOT / "sim" / "assets" / "dataset-1_walk_normal_001.bvh"
@@ -122,7 +123,7 @@ class LiveFake:
 def test_a_live_source_goes_out_as_movl_frames_with_the_devices_timestamps():
     from websockets.sync.server import serve
 
-    from server.protocol import decode_lidar_frame
+    from formats.protocol import decode_lidar_frame
 
     received, requests = [], []
 
@@ -153,7 +154,7 @@ def _collecting_server():
     """A bare WebSocket server that decodes every MOVL frame it gets: (server, port, frames)."""
     from websockets.sync.server import serve
 
-    from server.protocol import decode_lidar_frame
+    from formats.protocol import decode_lidar_frame
 
     received = []
 
@@ -167,9 +168,9 @@ def _collecting_server():
 
 
 def test_send_replays_a_recording(tmp_path, capsys):
+    from formats.recording import Recorder
     from sensors.send import cmd_send
     from server.hub import FrameResult
-    from server.recorder import Recorder
 
     rng = np.random.default_rng(3)
     clouds = [rng.uniform(-2, 2, size=(20 + k, 3)).astype(np.float32) for k in range(8)]
@@ -190,15 +191,11 @@ def test_send_replays_a_recording(tmp_path, capsys):
     assert cmd_send([f"replay:{tmp_path / 'absent.mcap'}", "--to", f"ws://127.0.0.1:{port}", "--sensor", "x"]) == 2
 
 
-def test_ingest_url_and_the_drop_oldest_queue():
+def test_ingest_url():
     assert ingest_url("ws://host:8000", "a b") == "ws://host:8000/ws/lidar/a%20b"
     assert ingest_url("http://host:8000/", "s") == "ws://host:8000/ws/lidar/s"
     with pytest.raises(ValueError, match="--to must be ws://HOST:PORT"):
         ingest_url("host:8000", "s")
-    q = DropOldest(2)
-    for k in range(5):
-        q.put(k)
-    assert (q.get(0), q.get(0), q.get(0), q.dropped) == (3, 4, None, 3)
 
 
 def test_serve_source_takes_sensor_sources(tmp_path):
@@ -269,12 +266,12 @@ def _serve(data: Path, port: int = 0, env: dict | None = None) -> tuple[Proc, in
 
 def _store_calibration(data: Path) -> None:
     """The calibration a user makes once (movin calibrate, or the viewer's buttons), for the sim's room."""
-    from calibration.store import calibrate_empty_room
+    from calibration.policy import calibrate
     from sensors.virtual import VirtualSource
 
     empty = [f.points for f in itertools.islice(VirtualSource(CLIP, loop=False).frames(), 20)]
     (data / "calibrations").mkdir(parents=True)
-    calibrate_empty_room(empty).save(data / "calibrations" / f"{SENSOR}.json")
+    calibrate(empty).save(data / "calibrations" / f"{SENSOR}.json")
 
 
 def _poses(port: int, n: int, timeout: float = 60.0) -> list[dict]:

@@ -10,8 +10,8 @@ import threading
 import numpy as np
 import pytest
 
+from formats.sources import SourceError
 from sensors import velodyne
-from sensors.base import SourceError
 from sensors.pcap import write_pcap
 from sensors.velodyne import HDL32E, VLP16, VLP32C, MalformedPacket, decode_packet, encode_packet
 

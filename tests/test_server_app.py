@@ -26,9 +26,9 @@ from server_doubles import fake_factory, scene, sensor_info, wait_until
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from formats.protocol import decode_message, encode_lidar_frame
 from server.app import create_app
 from server.main import ServerThread
-from server.protocol import decode_message, encode_lidar_frame
 from server.settings import Settings
 
 pytestmark = pytest.mark.timeout(60)
@@ -525,8 +525,8 @@ def test_replay_source_calibrates_from_its_empty_prefix_and_streams(tmp_path, sc
 
 def test_replay_of_a_recording_uses_the_recorded_calibration(tmp_path, sc):
     from calibration.calibrator import Calibrator
+    from formats.recording import Recorder
     from server.hub import FrameResult
-    from server.recorder import Recorder
     from server.sources import make_source
 
     calibration = Calibrator(tmp_path / "elsewhere").fit("cam", sc.empty[:5], ground=True, background=True)

@@ -24,9 +24,9 @@ from websockets.sync.client import connect
 
 from calibration.segment import Segmenter
 from calibration.store import Calibration
+from formats.protocol import encode_lidar_frame
 from server.app import create_app
 from server.main import ServerThread
-from server.protocol import encode_lidar_frame
 from server.settings import Settings
 
 pytestmark = pytest.mark.timeout(90)
@@ -180,8 +180,8 @@ def test_bad_kinds_profiles_and_spherical_documents_are_refused(srv):
 def test_a_replayed_session_says_its_profile_and_calibrates_for_it(tmp_path):
     """``--source replay:SESSION.npz`` of a Mid-360 session: its profile goes to the session, and
     the calibration from its empty prefix is the profile's spherical one."""
+    from formats.profiles import PROFILES
     from server.sources import make_source
-    from sim.profiles import PROFILES
 
     empty, people, _ = mid360()
     frames = empty + people

@@ -31,12 +31,12 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from calibration.store import Calibration, atomic_write_all
+from formats.protocol import ProtocolError, encode_lidar_frame
+from formats.recording import Recorder, RecordingState
 from server.app import create_app
 from server.ingest import check_frame
 from server.limits import CLOSE_ORIGIN, parse_origins, same_origin
 from server.main import ServerThread
-from server.protocol import ProtocolError, encode_lidar_frame
-from server.recorder import Recorder, RecordingState
 from server.settings import Settings
 
 pytestmark = pytest.mark.timeout(90)
@@ -129,7 +129,7 @@ def test_a_failed_write_marks_the_recording_failed_and_keeps_what_was_flushed(tm
     rec.stop()
     assert failures == [rec] and isinstance(rec.error, OSError) and rec.error.errno == errno.ENOSPC
     assert path.is_file() and 0 < path.stat().st_size <= 60_000 and not rec.removed
-    from server.recorder import read_recording
+    from formats.recording import read_recording
 
     kept = read_recording(path, points=False)  # up to the last good flush, torn tail cut off
     assert kept.meta["sensor"] == "demo" and len(kept.poses) >= 1

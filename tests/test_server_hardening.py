@@ -27,10 +27,10 @@ from websockets.sync.client import connect
 
 from calibration.errors import CalibrationError
 from calibration.store import Calibration
+from formats.protocol import DEFAULT_MAX_POINTS, ProtocolError, decode_lidar_json, encode_lidar_frame
 from server.app import create_app
 from server.ingest import TokenBucket
 from server.main import ServerThread
-from server.protocol import DEFAULT_MAX_POINTS, ProtocolError, decode_lidar_json, encode_lidar_frame
 from server.settings import Settings
 
 pytestmark = pytest.mark.timeout(60)

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from formats.protocol import valid_sensor_name
 from server.metrics import Metrics, labels
-from server.settings import Settings, parse_host_port, resolve, valid_sensor_name
+from server.settings import Settings, parse_host_port, resolve
 
 
 def test_precedence_defaults_config_env_flags(tmp_path):

@@ -9,9 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 from server_doubles import FakeEstimator
 
+from formats.protocol import decode_message, skeleton_message
 from server.hub import FrameResult, Hub
 from server.metrics import Metrics, labels
-from server.protocol import decode_message, skeleton_message
 from server.stream import EncodeCache, run_pose_stream
 
 

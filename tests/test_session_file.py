@@ -1,12 +1,12 @@
-"""sim.session_file: the session file's writer and its one reader, and the errors that name the problem."""
+"""formats.session_file: the session file's writer and its one reader, and the errors that name the problem."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from formats.session_file import SessionFile, SessionFileError
 from model.sensor import SensorSpec
-from sim.session_file import SessionFile, SessionFileError
 
 
 def _arrays(n_frames=4):

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formats.session_file import SessionFile
 from model.skeleton import BANDAI_JOINTS
 from sim.assets import demo_clip_path
 from sim.mesh_body import (
@@ -26,7 +27,6 @@ from sim.mesh_body import (
     with_stature,
 )
 from sim.session import Rig, simulate_session
-from sim.session_file import SessionFile
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -154,7 +154,7 @@ def test_clothes_change_the_legs_silhouette():
 
 @pytest.mark.parametrize("profile", ["mlx", "os1-64", "mid360", "d455"])
 def test_every_profile_sees_the_mesh_body(profile):
-    from sim.profiles import PROFILES
+    from formats.profiles import PROFILES
 
     if profile not in PROFILES:
         pytest.skip(f"no profile {profile}")

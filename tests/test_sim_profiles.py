@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
+from formats.profiles import PROFILES, SensorProfile, get_profile, grid_profile, session_profile
 from model.sensor import SensorSpec
-from sim.profiles import PROFILES, SensorProfile, get_profile, grid_profile, session_profile
 
 
 def _angles_deg(profile, frame=0):

@@ -24,10 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from server_doubles import FakeEstimator  # noqa: E402
 
-from server.display import DisplayStream, DisplayStreams  # noqa: E402
-from server.hub import FrameResult, Hub  # noqa: E402
-from server.metrics import Metrics  # noqa: E402
-from server.protocol import (  # noqa: E402
+from formats.protocol import (  # noqa: E402
     MSG_POSE,
     MSG_POSE_STAMPED,
     ProtocolError,
@@ -40,6 +37,9 @@ from server.protocol import (  # noqa: E402
     skeleton_message,
     stamped_pose_message,
 )
+from server.display import DisplayStream, DisplayStreams  # noqa: E402
+from server.hub import FrameResult, Hub  # noqa: E402
+from server.metrics import Metrics  # noqa: E402
 from server.stream import EncodeCache, parse_rate, parse_report, run_pose_stream  # noqa: E402
 from tracker.upsample import make_upsampler  # noqa: E402
 
@@ -342,8 +342,8 @@ def test_vmc_at_60_follows_the_display_rate_stream():
 
 def test_the_binary_fast_path_writes_the_message_dicts_bytes():
     """``encode_stamped_binary`` from the arrays == ``encode_binary`` of the message dict."""
+    from formats.protocol import encode_stamped_binary
     from server.display import DisplayPose
-    from server.protocol import encode_stamped_binary
     from server.stream import stamped_binary, stamped_message
 
     for m in build_stamped_sample():

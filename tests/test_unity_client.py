@@ -286,7 +286,7 @@ class _ReplayServer:
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
 
     async def _handler(self, ws):
-        from server.protocol import encode_binary, encode_json
+        from formats.protocol import encode_binary, encode_json
 
         self.connections += 1
         binary = "format=binary" in ws.request.path
@@ -380,7 +380,7 @@ def test_console_matches_a_python_client_on_movin_demo(build, tmp_path):
         pytest.skip("server.main is not importable yet: `movin demo` is not available")
     from websockets.sync.client import connect
 
-    from server.protocol import decode_message
+    from formats.protocol import decode_message
 
     port = _free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")

@@ -2,7 +2,7 @@
 and the rule for losing and finding the person), with no server in it.
 
 Every command runs the same ``LiveTracker``: the server's sessions (``server.session``), ``movin
-infer`` (``server.offline``), ``movin evaluate`` and ``movin bench`` (``evaluation``).
+infer`` (``evaluation.infer``), ``movin evaluate`` and ``movin bench`` (``evaluation``).
 """
 
 from tracker.live import (

@@ -26,10 +26,11 @@ fixed patterns and the firing order within the frame for ``rosette``.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
+import model.records as records
 from model.sensor import SensorSpec
 
 PATTERNS = ("grid", "rings", "pinhole", "rosette")
@@ -207,13 +208,7 @@ class SensorProfile:
 
     @classmethod
     def from_json(cls, text: str) -> SensorProfile:
-        data = json.loads(text)
-        if not isinstance(data, dict):
-            raise ValueError(f"sensor profile JSON is not an object: {text[:80]!r}")
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"SensorProfile: unknown keys {sorted(unknown)}")
-        return cls(**data)
+        return records.from_json(cls, text)
 
 
 PROFILES: dict[str, SensorProfile] = {

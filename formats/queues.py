@@ -79,6 +79,20 @@ class DropQueue(Generic[T]):
             self._cond.wait(left)
         return bool(self._items)
 
+    def clear(self) -> int:
+        """Discard every waiting item (counted in ``dropped``); how many there were."""
+        with self._cond:
+            n = len(self._items)
+            self._items.clear()
+            self.dropped += n
+        return n
+
+    @property
+    def drained(self) -> bool:
+        """Closed, and every item taken."""
+        with self._cond:
+            return self.closed and not self._items
+
     def close(self) -> None:
         """Refuse new items and wake every waiting consumer (they get what is left, then None)."""
         with self._cond:

@@ -2,9 +2,8 @@
 
 It runs the same `tracker.LiveTracker` as a live session (segmentation, model, smoothing, IK and the
 rule for losing and finding the person), frame by frame and causally, so its poses are the live
-poses (tests/test_infer_live.py holds them to a live session's, frame for frame). It sits in the
-server package because it reads the server's recordings (`server.recorder`); `movin evaluate` and
-`movin bench` are in `evaluation`.
+poses (tests/test_infer_live.py holds them to a live session's, frame for frame). Its input is any
+SOURCE of `sensors` that is a file, a plain `.npz` session or `.mcap` recording path included.
 """
 
 from __future__ import annotations
@@ -17,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from formats.session_file import SessionFile
 from model.pose import PoseFrame, local_translations, stack_poses
-from sim.session_file import SessionFile
 from tracker import LOST_AFTER, FrameResult, LiveTracker, build_tracker
 
 # ---- inputs ---------------------------------------------------------------------------------
@@ -35,50 +34,19 @@ class FrameSource:
     calibration: object | None = None  # the recording's own calibration, when it holds one
 
 
-def load_source(path: str | Path) -> FrameSource:
-    """A session file, a recording, or any SOURCE string of ``sensors`` (``ros:BAG``, ``pcd:DIR``, ...)."""
-    spec = str(path)
-    if spec.startswith("replay:"):
-        return load_source(spec.partition(":")[2])
-    if not Path(spec).exists() and ":" in spec:
-        return load_sensor_source(spec)
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such session or recording")
-    if path.suffix == ".npz":
-        session = SessionFile.load(path)
-        return FrameSource(session.frames(), session.timestamps, session.empty_frames, session)
-    if path.suffix == ".mcap":
-        from server.recorder import iter_recording_frames, read_recording
+def load_source(spec: str | Path) -> FrameSource:
+    """Every frame of a session file, a recording, or any SOURCE of ``sensors`` that is a file
+    (``ros:BAG``, ``pcd:DIR``, ...; ``sim:CLIP.bvh`` plays its clip once)."""
+    from formats.sources import SourceError
+    from sensors import open_source
 
-        items = list(iter_recording_frames(path))
-        rec = read_recording(path, points=False)
-        calibration = None
-        doc = getattr(rec, "calibration", None)
-        if doc:
-            from calibration.store import Calibration
-
-            calibration = Calibration.from_dict(doc) if isinstance(doc, dict) else doc
-        return FrameSource([p for _, p in items], np.array([t for t, _ in items]), 0, None, calibration)
-    raise ValueError(f"{path}: unknown input type {path.suffix!r} (need a .npz session or a .mcap recording)")
-
-
-def load_sensor_source(spec: str) -> FrameSource:
-    """Every frame of a ``sensors`` SOURCE (a file; ``sim:`` plays its clip once)."""
-    from sensors import SourceError, is_source, open_source
-
-    if not is_source(spec):
-        raise FileNotFoundError(f"{spec}: no such session or recording, and not a SOURCE (docs/sensors.md)")
+    spec = str(spec)
     try:
-        if spec.startswith("sim:"):
-            from sensors.clock import ClockRepairedSource
-            from sensors.virtual import VirtualSource
-
-            source = ClockRepairedSource(VirtualSource(spec[4:], spec, loop=False))
-        else:
-            source = open_source(spec)
+        source = open_source(spec, paths=True)
         if source.live:
             raise SourceError(f"{spec}: a live device; `movin infer` reads files (record it, or use movin serve)")
+        if hasattr(source, "play_once"):
+            source.play_once()
         frames = list(source.frames())
     except SourceError as e:
         raise ValueError(str(e)) from None
@@ -87,8 +55,13 @@ def load_sensor_source(spec: str) -> FrameSource:
     if source.stats.malformed:
         print(f"infer: {spec}: skipped {source.stats.malformed} malformed messages ({source.stats.notes[0]})",
               file=sys.stderr)
+    calibration = getattr(source, "calibration", None)
+    if calibration is not None:
+        from calibration.store import Calibration
+
+        calibration = Calibration.from_dict(calibration)
     return FrameSource([f.points for f in frames], np.array([f.timestamp for f in frames]),
-                       int(getattr(source, "empty_frames", 0) or 0), None)
+                       int(getattr(source, "empty_frames", 0) or 0), getattr(source, "session", None), calibration)
 
 
 def source_calibration(src: FrameSource, calibration_path: str | Path | None):
@@ -100,9 +73,9 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
         return src.calibration
     if src.empty_frames <= 0:
         raise ValueError("the input has no empty-room frames to calibrate from: pass --calibration FILE")
-    from calibration.spherical import calibrate_session
+    from calibration.policy import calibrate_session
 
-    return calibrate_session(src.frames[: src.empty_frames], src.session)  # any scan pattern (sim.profiles)
+    return calibrate_session(src.frames[: src.empty_frames], src.session)  # any scan pattern (formats.profiles)
 
 
 # ---- the tracker, frame by frame ------------------------------------------------------------

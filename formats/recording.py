@@ -18,7 +18,7 @@ plus a ``movin.recording`` metadata record (format version, sensor, start time, 
 message of the pose stream). Message log times are the ingest timestamps in nanoseconds (the
 pose keeps the float seconds too, as ``sensor_timestamp``).
 
-Crash safety: ``Recorder.offer`` only queues (pipeline thread, ``server.queues.DropQueue``); a
+Crash safety: ``Recorder.offer`` only queues (pipeline thread, ``formats.queues.DropQueue``); a
 writer thread encodes and writes,
 and closes the current chunk and flushes the file at least every ``flush_interval`` seconds (0.5 s).
 A process killed mid-recording leaves a file whose complete chunks hold every frame up to the last
@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, Any, Protocol
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -53,11 +53,9 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from formats.queues import DropQueue
 from model.pose import PoseFrame
-from server.queues import DropQueue
-
-if TYPE_CHECKING:
-    from tracker import FrameResult
+from model.rotations import quat_from_matrix
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +120,20 @@ POSE_SCHEMA = {
 _UNSET = object()
 
 
+class FrameToRecord(Protocol):
+    """What the recorder writes of a frame: the fields of ``tracker.FrameResult`` it reads."""
+
+    sensor: str
+    seq: int
+    timestamp: float
+    s_points: np.ndarray  # (N, 3) sensor frame
+    foreground: np.ndarray | None  # (N,) bool, when segmented
+    pose: PoseFrame | None
+    state: str
+    latency_ms: dict[str, float]
+    calibration: Any  # the frame's calibration.store.Calibration (to_dict, T_world_sensor), or None
+
+
 class RecordingError(ValueError):
     """A recording file that cannot be read; the message names the file and what is wrong."""
 
@@ -138,13 +150,6 @@ def _ns(t: float) -> int:
 def _f(a: np.ndarray) -> list:
     """float64 -> nested lists of floats; JSON keeps a double's value exactly."""
     return np.asarray(a, dtype=np.float64).tolist()
-
-
-def quat_from_rotation_matrix(r: np.ndarray) -> np.ndarray:
-    """(3, 3) -> (4,) xyzw."""
-    from model.rotations import quat_from_matrix
-
-    return np.asarray(quat_from_matrix(np.asarray(r, dtype=np.float64)))
 
 
 def encode_point_cloud(sensor: str, timestamp: float, s_points: np.ndarray,
@@ -248,7 +253,7 @@ class Recorder:
         self.failed_at: float | None = None  # time.time() of the failed write
         self.removed = False  # True: the failure left no frame on disk and the file was removed
         self._on_failure = on_failure
-        self._queue: DropQueue[FrameResult] = DropQueue(max_queue, on_drop=self._dropped)
+        self._queue: DropQueue[FrameToRecord] = DropQueue(max_queue, on_drop=self._dropped)
         self._error: BaseException | None = None
         self._last_T: np.ndarray | None = None
         self._last_calibration: Any = _UNSET
@@ -276,7 +281,7 @@ class Recorder:
         if skeleton is not None:
             meta["skeleton"] = json.dumps(skeleton, separators=(",", ":"))
         profile = _sensor_profile(calibration)
-        if profile:  # the scan pattern (sim.profiles name), from the calibration (issue 16)
+        if profile:  # the scan pattern (formats.profiles name), from the calibration (issue 16)
             meta["sensor_profile"] = profile
         meta.update(extra or {})
         self._writer.add_metadata(FORMAT, meta)
@@ -294,7 +299,7 @@ class Recorder:
         return self._writer.register_channel(topic, "json", sid)
 
     # pipeline thread
-    def offer(self, result: FrameResult) -> None:
+    def offer(self, result: FrameToRecord) -> None:
         if result.sensor == self.sensor:
             self._queue.put(result)
 
@@ -371,7 +376,7 @@ class Recorder:
         except (OSError, ValueError):  # the buffered tail could not be written either (the disk is still full)
             pass
 
-    def _write(self, r: FrameResult) -> None:
+    def _write(self, r: FrameToRecord) -> None:
         t = float(r.timestamp)
         ns = _ns(t)
         s = self.stats
@@ -385,7 +390,7 @@ class Recorder:
         T = None if cal is None else np.asarray(cal.T_world_sensor, dtype=np.float64)
         if T is not None and (self._last_T is None or not np.allclose(T, self._last_T, atol=1e-9)):
             self._last_T = T
-            q = quat_from_rotation_matrix(T[:3, :3])
+            q = quat_from_matrix(T[:3, :3])
             tf = {"timestamp": _stamp(t), "parent_frame_id": "world", "child_frame_id": self.sensor,
                   "translation": dict(zip("xyz", _f(T[:3, 3]), strict=True)),
                   "rotation": dict(zip("xyzw", _f(q), strict=True))}
@@ -603,74 +608,3 @@ def repair_recording(path: str | os.PathLike[str]) -> int:
 
 
 # --- BVH export ------------------------------------------------------------------------------------
-
-
-def recording_motion(rec: Recording, *, fps: float = 20.0, upsample: bool = False):
-    """The recorded poses as a ``model.bvh.Motion`` sampled at ``fps`` on the recording's clock.
-
-    ``upsample``: first turn the 20 Hz poses into the display-rate stream a live ``?rate=60``
-    client got (``tracker.upsample``, causal: forecasts and blends), sampled at its own grid.
-
-    Frame k is the pose at ``t0 + k / fps`` (t0 the first pose's timestamp), interpolated between
-    the two recorded poses around it (slerp, lerp): dropped frames and moments without a person are
-    bridged, and a 20 Hz stream maps one pose to one frame. The skeleton's rest offsets are the
-    median of the predicted ones; every frame keeps its own translations (the root on the floor
-    under the pelvis, the wire form of ``model.pose``; the pelvis; and the bones, which change while
-    the body scale settles, ``model.bodyscale``), so the BVH's forward kinematics is the stream's
-    (``write_bvh(positions="auto")`` gives a position channel to every joint whose bone moves).
-    """
-    from model.bvh import Motion
-    from model.pose import local_translations, stack_poses
-    from model.rotations import quat_normalize, quat_slerp, quat_unroll
-    from model.skeleton import Skeleton, bandai_skeleton
-
-    if not rec.poses:
-        raise RecordingError(f"recording {str(rec.path)!r} has no poses (nobody was tracked)")
-    poses = sorted(rec.poses, key=lambda p: p.timestamp)
-    sk_msg = rec.skeleton or {}
-    default = bandai_skeleton()
-    names = tuple(sk_msg.get("joint_names", default.names))
-    parents = np.asarray(sk_msg.get("parents", default.parents))
-    J = len(names)
-    t = np.array([p.timestamp for p in poses])  # (P,)
-    if upsample:
-        from tracker.upsample import display_rate_poses
-
-        times, fast = display_rate_poses([(p.timestamp, p) for p in poses], rate_hz=fps)
-        keep = [k for k, p in enumerate(fast) if p is not None]
-        t = np.asarray(times)[keep]
-        poses = [fast[k] for k in keep]
-    arrays = stack_poses(poses)
-    rot = quat_unroll(arrays["rotations"], axis=0)  # (P, J, 4)
-    if rot.shape[1:] != (J, 4) or arrays["offsets"].shape[1:] != (J, 3):
-        raise RecordingError(f"recording {str(rec.path)!r}: poses have {rot.shape[1:]} rotations for {J} joints")
-    trans = local_translations(arrays["root_position"], rot, arrays["offsets"], root="floor")  # (P, J, 3)
-    bones = np.median(arrays["offsets"], axis=0)  # (J, 3)
-
-    n = int(np.floor((t[-1] - t[0]) * fps + 1e-6)) + 1
-    grid = t[0] + np.arange(n) / fps  # (F,)
-    hi = np.clip(np.searchsorted(t, grid, side="left"), 0, len(t) - 1)
-    lo = np.clip(hi - 1, 0, len(t) - 1)
-    exact = np.abs(t[hi] - grid) < 1e-6
-    lo = np.where(exact, hi, lo)
-    span = np.where(t[hi] > t[lo], t[hi] - t[lo], 1.0)
-    w = np.where(exact, 0.0, np.clip((grid - t[lo]) / span, 0.0, 1.0))  # (F,)
-    l_rot = quat_normalize(quat_slerp(rot[lo], rot[hi], np.broadcast_to(w[:, None], (n, J))))
-    l_trans = trans[lo] * (1 - w)[:, None, None] + trans[hi] * w[:, None, None]
-    end_sites = default.end_sites if names == default.names else {}
-    skeleton = Skeleton(names, parents, bones, dict(end_sites))
-    return Motion(skeleton, l_rot, l_trans, 1.0 / fps)
-
-
-def export_bvh(recording: str | os.PathLike[str] | Recording, out: str | os.PathLike[str], *,
-               fps: float = 20.0, upsample: bool = False) -> Path:
-    """Write the recording's motion as BVH (centimetres, the Bandai joint names) to ``out``
-    (``upsample``: the display-rate stream, ``recording_motion``)."""
-    from model.bvh import write_bvh
-
-    rec = recording if isinstance(recording, Recording) else read_recording(recording, points=False)
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp")
-    write_bvh(tmp, recording_motion(rec, fps=fps, upsample=upsample), positions="auto")
-    os.replace(tmp, out)
-    return out

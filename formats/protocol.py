@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -53,6 +54,14 @@ SERVER_TIMES = ("received", "pose", "out")
 MAX_JOINTS = 1024  # a sanity bound for decoders; the Bandai skeleton has 22
 
 AXES = {"up": "+y", "forward": "+z", "handedness": "right"}
+
+# A sensor's name, as it stands in the ingest and stream paths (/ws/lidar/{sensor}) and in files.
+SENSOR_NAME = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$"
+_SENSOR_RE = re.compile(SENSOR_NAME)
+
+
+def valid_sensor_name(name: str) -> bool:
+    return isinstance(name, str) and bool(_SENSOR_RE.match(name))
 
 
 class ProtocolError(ValueError):
