@@ -81,7 +81,7 @@ class BodyScale:
         valid = np.asarray(valid, dtype=bool)
         heights = np.asarray(sampled)[valid, 1]
         if len(heights) >= self.min_points:
-            top = float(percentile_98(heights))
+            top = percentile_98(heights)
             pos = pose.positions
             pred_top = max(float(pos[self.head, 1]) + HEAD_TOP, float(pos[self.hands[0], 1]) + HAND_TOP,
                            float(pos[self.hands[1], 1]) + HAND_TOP)
@@ -101,23 +101,22 @@ class BodyScale:
         return scale_pose(pose, s)
 
 
-def percentile_98(a: np.ndarray) -> np.floating:
-    """``np.percentile(a, 98)`` of a 1-D float array, the same bits: one partition, numpy's own
-    linear interpolation in the array's dtype, without its general-purpose set-up (most of the
-    time on a few hundred heights). NaN if `a` has one, as numpy gives."""
-    if a.dtype.kind != "f" or a.ndim != 1 or len(a) == 0:
-        return np.percentile(a, 98)
+def percentile_98(a: np.ndarray) -> float:
+    """``np.percentile(a, 98)`` (linear interpolation) of a 1-D array: one partition, without
+    numpy's general-purpose set-up, which is most of the time on a few hundred heights. NaN if
+    `a` holds one."""
+    a = np.asarray(a)
     n = len(a)
+    if a.ndim != 1 or n == 0:
+        raise ValueError(f"percentile_98: need a non-empty 1-D array, got shape {a.shape}")
     virtual = (n - 1) * 0.98
     lo = math.floor(virtual)
     hi = min(lo + 1, n - 1)
     part = np.partition(a, (lo, hi, n - 1))  # the last: where a NaN sorts
     if np.isnan(part[-1]):
-        return part[-1]
-    below, above = part[lo], part[hi]
-    t = virtual - lo
-    diff = above - below
-    return above - diff * (1 - t) if t >= 0.5 else below + diff * t
+        return math.nan
+    below, above = float(part[lo]), float(part[hi])
+    return below + (above - below) * (virtual - lo)
 
 
 class RunningMedian:

@@ -23,11 +23,9 @@ from model.pose import HIPS, local_translations
 from model.rotations import (
     axis_angle_from_quat,
     matrix_from_quat,
-    matrix_from_sixd,
     matrix_from_sixd_floats,
     quat_apply,
     quat_apply_floats,
-    quat_from_matrix,
     quat_from_matrix_floats,
     quat_inv,
     quat_mul,
@@ -105,6 +103,15 @@ def decode_pose(
 
 
 _IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_NAN_MATRIX = (math.nan,) * 9
+
+
+def _matrix(d6: list) -> tuple:
+    """The rotation matrix of a 6D rotation; NaN for one with a zero column (no rotation to read)."""
+    try:
+        return matrix_from_sixd_floats(d6)
+    except ZeroDivisionError:
+        return _NAN_MATRIX
 
 
 class PoseDecoder:
@@ -112,7 +119,8 @@ class PoseDecoder:
 
     One frame is 21 rotations and 22 joints, so it runs joint by joint on Python floats (the
     `*_floats` functions of `model.rotations`, `model.kinematics.fk_positions_floats`), with the
-    skeleton's rest directions found once here; `decode_pose_naive` is the numpy reference.
+    skeleton's rest directions found once here. The tests hold it to the same steps in whole-array
+    numpy (`matrix_from_sixd`, `quat_from_matrix`, `offsets_from_local`, `forward_kinematics`).
     """
 
     def __init__(self, skeleton: Skeleton):
@@ -134,16 +142,13 @@ class PoseDecoder:
 
     def __call__(self, g: np.ndarray, x: np.ndarray, centroid: np.ndarray) -> dict[str, np.ndarray]:
         gl, xl = g.tolist(), x.tolist()
-        cx, cy, cz = np.asarray(centroid, dtype=np.float64).tolist()
-        root = (gl[0] + cx * 1.0, gl[1] + cy * 0.0, gl[2] + cz * 1.0)
+        cx, _, cz = np.asarray(centroid, dtype=np.float64).tolist()
+        root = (gl[0] + cx, gl[1], gl[2] + cz)  # the pelvis height stays absolute
         J = len(self._offsets)
         mats = [_IDENTITY] * J  # local rotation matrices, row-major
-        try:
-            mats[HIPS] = matrix_from_sixd_floats(gl[3:9])
-            for k, j in enumerate(self._local):
-                mats[j] = matrix_from_sixd_floats(xl[k][3:9])
-        except ZeroDivisionError:  # a zero 6D column: the reference's NaNs, as it gives them
-            return decode_pose_naive(self.skeleton, g, x, centroid)
+        mats[HIPS] = _matrix(gl[3:9])
+        for k, j in enumerate(self._local):
+            mats[j] = _matrix(xl[k][3:9])
         rotations = [quat_from_matrix_floats(m) for m in mats]
         offsets = list(self._offsets)
         for k, (j, (parent, direction)) in enumerate(zip(self._local, self._bones)):
@@ -166,30 +171,6 @@ class PoseDecoder:
             "contacts": np.array([min(max(c, 0.0), 1.0) for c in gl[15:17]]),
             "positions": np.array(positions),
         }
-
-
-def decode_pose_naive(
-    skeleton: Skeleton, g: np.ndarray, x: np.ndarray, centroid: np.ndarray
-) -> dict[str, np.ndarray]:
-    """`decode_pose` in whole-array numpy: the reference `PoseDecoder` is tested against."""
-    root_pos = g[:3] + centroid * np.array([1.0, 0.0, 1.0])
-    J = len(BANDAI_JOINTS)
-    mats = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()  # (J, 3, 3) local rotation matrices
-    sixd = np.concatenate([g[None, 3:9], x[:, 3:9]]).astype(np.float64)  # the pelvis', then the 20 local joints'
-    m = matrix_from_sixd(sixd)
-    mats[HIPS], mats[LOCAL_INDEX] = m[0], m[1:]
-    rotations = quat_from_matrix(mats)
-    offsets = offsets_from_local(skeleton, x[:, :3].astype(np.float64))
-    # joint_Root (identity) on the floor under the pelvis: the wire form (model.pose).
-    l_trans = local_translations(root_pos, rotations, offsets, root="floor")
-    positions, _ = forward_kinematics(skeleton.parents, l_trans, rotations)
-    return {
-        "root_position": root_pos,
-        "rotations": rotations,
-        "offsets": offsets,
-        "contacts": np.clip(g[15:17], 0.0, 1.0).astype(np.float64),
-        "positions": positions,
-    }
 
 
 CONTACTS = slice(15, 17)  # the foot contacts in g

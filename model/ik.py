@@ -44,64 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from model.rotations import quat_apply_floats, quat_apply_one, quat_mul_floats
+from model.rotations import quat_apply_floats, quat_inv_floats, quat_mul_floats, quat_normalize_floats
 from model.skeleton import Skeleton
 
 _EPS = 1e-9
 
 
-# Single-vector helpers on (3,) and (4,) arrays, for the reference path (`two_bone_ik_naive`,
-# `FootContactIKNaive`). The live path uses their tuple twins below (`_f_*`): even these cost a
-# microsecond or more a call in array creation, and the IK runs twice a frame inside the 5 ms budget.
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    ux, uy, uz = u.tolist()
-    vx, vy, vz = v.tolist()
-    return np.array([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx])
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a.tolist()
-    bx, by, bz, bw = b.tolist()
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
-
-
-def _qinv(q: np.ndarray) -> np.ndarray:
-    return np.array([-q[0], -q[1], -q[2], q[3]])
-
-
-def _qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Shortest-arc rotation taking direction u to direction v (both (3,), any length > 0)."""
-    u, v = _unit(u)[0], _unit(v)[0]
-    w = 1.0 + float(np.dot(u, v))
-    if w < 1e-9:  # opposite: a half turn about any perpendicular
-        return np.append(_any_perpendicular(u), 0.0)
-    q = np.append(_cross(u, v), w)
-    return q / np.sqrt(np.dot(q, q))
-
-
-def _unit(v: np.ndarray) -> tuple[np.ndarray, float]:
-    x, y, z = v.tolist()
-    n = math.sqrt(x * x + y * y + z * z)
-    return (np.array([x / n, y / n, z / n]) if n > _EPS else np.zeros(3)), n
-
-
-def _angle(u: np.ndarray, v: np.ndarray) -> float:
-    """Angle (radians) between two unit vectors."""
-    return float(np.arccos(np.clip(np.dot(u, v), -1.0, 1.0)))
-
-
-def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation by `angle` about the unit `axis`."""
-    return np.append(axis * np.sin(0.5 * angle), np.cos(0.5 * angle))
-
-
-def _any_perpendicular(v: np.ndarray) -> np.ndarray:
-    trial = np.array([1.0, 0.0, 0.0]) if abs(v[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    return _unit(_cross(v, trial))[0]
-
-
-def two_bone_ik_naive(
+def two_bone_ik(
     g_hip: np.ndarray,
     g_knee: np.ndarray,
     g_foot: np.ndarray,
@@ -126,192 +75,119 @@ def two_bone_ik_naive(
     total length or nearer than their difference, get the leg stretched (or folded) as far as
     possible toward them, `eps` short of the limit; the result is always finite.
     """
-    a, b, c, t = (np.asarray(x, dtype=np.float64) for x in (g_hip, g_knee, g_foot, target))
-    g_hip_rot, g_knee_rot = np.asarray(g_hip_rot, dtype=np.float64), np.asarray(g_knee_rot, dtype=np.float64)
-    if not all(np.all(np.isfinite(x)) for x in (a, b, c, t)):
-        raise ValueError(f"two_bone_ik: non-finite input, hip {a}, knee {b}, foot {c}, target {t}")
-    l_ab = _unit(b - a)[1]
-    l_bc = _unit(c - b)[1]
-    if l_ab < eps or l_bc < eps:
-        raise ValueError(f"two_bone_ik: bone lengths {l_ab:.3g}, {l_bc:.3g} m; both must be > {eps}")
-    ac, l_ac = _unit(c - a)
-    at, l_at = _unit(t - a)
-    if l_at < _EPS:  # target on the hip: any direction is as good, keep the current one
-        at = ac if l_ac > _EPS else _unit(b - a)[0]
-    l_at = float(np.clip(l_at, abs(l_ab - l_bc) + eps, l_ab + l_bc - eps))
-
-    # The hinge axis: the normal of the plane the leg bends in now; for a straight leg, the
-    # plane toward the pole; failing that, any.
-    axis, n = _unit(_cross(c - a, b - a))
-    if n < 1e-6 * l_ab * l_bc:
-        if pole is not None:
-            axis, n = _unit(_cross(c - a, np.asarray(pole, dtype=np.float64) - a))
-        if n < _EPS:
-            axis = _any_perpendicular(ac if l_ac > _EPS else _unit(b - a)[0])
-
-    # 1. Bend: hip-side angle (foot line vs thigh) and knee angle to what the new length needs.
-    ab = _unit(b - a)[0]
-    ba, bc = -ab, _unit(c - b)[0]
-    hip_now = _angle(ac, ab) if l_ac > _EPS else 0.0
-    knee_now = _angle(ba, bc)
-    hip_new = float(np.arccos(np.clip((l_ab**2 + l_at**2 - l_bc**2) / (2 * l_ab * l_at), -1.0, 1.0)))
-    knee_new = float(np.arccos(np.clip((l_ab**2 + l_bc**2 - l_at**2) / (2 * l_ab * l_bc), -1.0, 1.0)))
-    r_hip = _rot(axis, hip_new - hip_now)
-    r_knee = _rot(axis, knee_new - knee_now)  # about the knee, after the hip's turn (same axis)
-    hip_rot = _qmul(r_hip, g_hip_rot)
-    knee_rot = _qmul(r_knee, _qmul(r_hip, g_knee_rot))
-    knee = a + quat_apply_one(r_hip, b - a)
-    foot = knee + quat_apply_one(_qmul(r_knee, r_hip), c - b)
-
-    # 2. Swing: the foot line onto the target line.
-    r_swing = _qbetween(foot - a, at)
-    hip_rot = _qmul(r_swing, hip_rot)
-    knee_rot = _qmul(r_swing, knee_rot)
-    knee = a + quat_apply_one(r_swing, knee - a)
-
-    # 3. Twist about the hip-target line so the knee points at the pole.
-    if pole is not None:
-        k_perp = (knee - a) - np.dot(knee - a, at) * at
-        p_perp = (np.asarray(pole, dtype=np.float64) - a) - np.dot(np.asarray(pole) - a, at) * at
-        k_dir, k_n = _unit(k_perp)
-        p_dir, p_n = _unit(p_perp)
-        if k_n > 1e-6 and p_n > 1e-6:
-            twist = np.arctan2(np.dot(_cross(k_dir, p_dir), at), np.dot(k_dir, p_dir))
-            r_twist = _rot(at, float(twist))
-            hip_rot = _qmul(r_twist, hip_rot)
-            knee_rot = _qmul(r_twist, knee_rot)
-    return hip_rot / np.sqrt(np.dot(hip_rot, hip_rot)), knee_rot / np.sqrt(np.dot(knee_rot, knee_rot))
-
-
-def two_bone_ik(
-    g_hip: np.ndarray,
-    g_knee: np.ndarray,
-    g_foot: np.ndarray,
-    g_hip_rot: np.ndarray,
-    g_knee_rot: np.ndarray,
-    target: np.ndarray,
-    pole: np.ndarray | None = None,
-    *,
-    eps: float = 1e-6,
-) -> tuple[np.ndarray, np.ndarray]:
-    """`two_bone_ik_naive` (see it for the method and the arguments) on Python floats: the same
-    steps in the same order, without numpy's per-call cost on (3,) arrays."""
     a, b, c, t, hr, kr = (tuple(np.asarray(x, dtype=np.float64).tolist())
                           for x in (g_hip, g_knee, g_foot, target, g_hip_rot, g_knee_rot))
     p = None if pole is None else tuple(np.asarray(pole, dtype=np.float64).tolist())
-    hip_rot, knee_rot = _two_bone_ik_floats(a, b, c, hr, kr, t, p, eps)
+    hip_rot, knee_rot = _two_bone_ik(a, b, c, hr, kr, t, p, eps)
     return np.array(hip_rot), np.array(knee_rot)
 
 
-def _two_bone_ik_floats(a: tuple, b: tuple, c: tuple, g_hip_rot: tuple, g_knee_rot: tuple, t: tuple,
-                        pole: tuple | None, eps: float = 1e-6) -> tuple[tuple, tuple]:
+# The solver runs twice a frame on one leg: on Python floats (tuples), since numpy's per-call cost
+# on (3,) arrays would be most of its time. Quaternion products and rotations are the
+# `model.rotations` float kernels; the vector arithmetic is below.
+def _two_bone_ik(a: tuple, b: tuple, c: tuple, g_hip_rot: tuple, g_knee_rot: tuple, t: tuple,
+                 pole: tuple | None, eps: float = 1e-6) -> tuple[tuple, tuple]:
     if not all(map(math.isfinite, a + b + c + t)):
         raise ValueError(f"two_bone_ik: non-finite input, hip {a}, knee {b}, foot {c}, target {t}")
-    ab_v, bc_v, ac_v = _f_sub(b, a), _f_sub(c, b), _f_sub(c, a)
-    ab, l_ab = _f_unit(ab_v)
-    bc, l_bc = _f_unit(bc_v)
+    ab_v, bc_v, ac_v = _sub(b, a), _sub(c, b), _sub(c, a)
+    ab, l_ab = _unit(ab_v)
+    bc, l_bc = _unit(bc_v)
     if l_ab < eps or l_bc < eps:
         raise ValueError(f"two_bone_ik: bone lengths {l_ab:.3g}, {l_bc:.3g} m; both must be > {eps}")
-    ac, l_ac = _f_unit(ac_v)
-    at, l_at = _f_unit(_f_sub(t, a))
-    if l_at < _EPS:
+    ac, l_ac = _unit(ac_v)
+    at, l_at = _unit(_sub(t, a))
+    if l_at < _EPS:  # target on the hip: any direction is as good, keep the current one
         at = ac if l_ac > _EPS else ab
     l_at = min(max(l_at, abs(l_ab - l_bc) + eps), l_ab + l_bc - eps)
 
-    axis, n = _f_unit(_f_cross(ac_v, ab_v))
+    # The hinge axis: the normal of the plane the leg bends in now; for a straight leg, the
+    # plane toward the pole; failing that, any.
+    axis, n = _unit(_cross(ac_v, ab_v))
     if n < 1e-6 * l_ab * l_bc:
         if pole is not None:
-            axis, n = _f_unit(_f_cross(ac_v, _f_sub(pole, a)))
+            axis, n = _unit(_cross(ac_v, _sub(pole, a)))
         if n < _EPS:
-            axis = _f_any_perpendicular(ac if l_ac > _EPS else ab)
+            axis = _any_perpendicular(ac if l_ac > _EPS else ab)
 
-    # 1. Bend
-    hip_now = _f_angle(ac, ab) if l_ac > _EPS else 0.0
-    knee_now = _f_angle((-ab[0], -ab[1], -ab[2]), bc)
+    # 1. Bend: hip-side angle (foot line vs thigh) and knee angle to what the new length needs.
+    hip_now = _angle(ac, ab) if l_ac > _EPS else 0.0
+    knee_now = _angle((-ab[0], -ab[1], -ab[2]), bc)
     hip_new = math.acos(min(max((l_ab**2 + l_at**2 - l_bc**2) / (2 * l_ab * l_at), -1.0), 1.0))
     knee_new = math.acos(min(max((l_ab**2 + l_bc**2 - l_at**2) / (2 * l_ab * l_bc), -1.0), 1.0))
-    r_hip = _f_rot(axis, hip_new - hip_now)
-    r_knee = _f_rot(axis, knee_new - knee_now)
+    r_hip = _about(axis, hip_new - hip_now)
+    r_knee = _about(axis, knee_new - knee_now)  # about the knee, after the hip's turn (same axis)
     hip_rot = quat_mul_floats(r_hip, g_hip_rot)
     knee_rot = quat_mul_floats(r_knee, quat_mul_floats(r_hip, g_knee_rot))
-    knee = _f_add(a, quat_apply_floats(r_hip, ab_v))
-    foot = _f_add(knee, quat_apply_floats(quat_mul_floats(r_knee, r_hip), bc_v))
+    knee = _add(a, quat_apply_floats(r_hip, ab_v))
+    foot = _add(knee, quat_apply_floats(quat_mul_floats(r_knee, r_hip), bc_v))
 
-    # 2. Swing
-    r_swing = _f_qbetween(_f_sub(foot, a), at)
+    # 2. Swing: the foot line onto the target line.
+    r_swing = _between(_sub(foot, a), at)
     hip_rot = quat_mul_floats(r_swing, hip_rot)
     knee_rot = quat_mul_floats(r_swing, knee_rot)
-    knee = _f_add(a, quat_apply_floats(r_swing, _f_sub(knee, a)))
+    knee = _add(a, quat_apply_floats(r_swing, _sub(knee, a)))
 
-    # 3. Twist
+    # 3. Twist about the hip-target line so the knee points at the pole.
     if pole is not None:
-        ka, pa = _f_sub(knee, a), _f_sub(pole, a)
-        k, p = _f_dot(ka, at), _f_dot(pa, at)
-        k_dir, k_n = _f_unit((ka[0] - k * at[0], ka[1] - k * at[1], ka[2] - k * at[2]))
-        p_dir, p_n = _f_unit((pa[0] - p * at[0], pa[1] - p * at[1], pa[2] - p * at[2]))
+        ka, pa = _sub(knee, a), _sub(pole, a)
+        k, p = _dot(ka, at), _dot(pa, at)
+        k_dir, k_n = _unit((ka[0] - k * at[0], ka[1] - k * at[1], ka[2] - k * at[2]))
+        p_dir, p_n = _unit((pa[0] - p * at[0], pa[1] - p * at[1], pa[2] - p * at[2]))
         if k_n > 1e-6 and p_n > 1e-6:
-            r_twist = _f_rot(at, math.atan2(_f_dot(_f_cross(k_dir, p_dir), at), _f_dot(k_dir, p_dir)))
+            r_twist = _about(at, math.atan2(_dot(_cross(k_dir, p_dir), at), _dot(k_dir, p_dir)))
             hip_rot = quat_mul_floats(r_twist, hip_rot)
             knee_rot = quat_mul_floats(r_twist, knee_rot)
-    return _f_qnormalize(hip_rot), _f_qnormalize(knee_rot)
+    return quat_normalize_floats(hip_rot), quat_normalize_floats(knee_rot)
 
 
-# Tuple twins of the array helpers above, for `two_bone_ik` and `FootContactIK`: Python floats in and out
-# (quaternion products and rotations: `model.rotations.quat_mul_floats`, `quat_apply_floats`).
-def _qinv_f(q: tuple) -> tuple:
-    return (-q[0], -q[1], -q[2], q[3])
-
-
-def _f_add(u: tuple, v: tuple) -> tuple:
+def _add(u: tuple, v: tuple) -> tuple:
     return (u[0] + v[0], u[1] + v[1], u[2] + v[2])
 
 
-def _f_sub(u: tuple, v: tuple) -> tuple:
+def _sub(u: tuple, v: tuple) -> tuple:
     return (u[0] - v[0], u[1] - v[1], u[2] - v[2])
 
 
-def _f_dot(u: tuple, v: tuple) -> float:
+def _dot(u: tuple, v: tuple) -> float:
     return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
-def _f_cross(u: tuple, v: tuple) -> tuple:
+def _cross(u: tuple, v: tuple) -> tuple:
     ux, uy, uz = u
     vx, vy, vz = v
     return (uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx)
 
 
-def _f_unit(v: tuple) -> tuple[tuple, float]:
+def _unit(v: tuple) -> tuple[tuple, float]:
+    """(v / |v|, |v|); the zero vector for a vector shorter than 1e-9."""
     x, y, z = v
     n = math.sqrt(x * x + y * y + z * z)
     return ((x / n, y / n, z / n) if n > _EPS else (0.0, 0.0, 0.0)), n
 
 
-def _f_angle(u: tuple, v: tuple) -> float:
-    return math.acos(min(max(_f_dot(u, v), -1.0), 1.0))
+def _angle(u: tuple, v: tuple) -> float:
+    """Angle (radians) between two unit vectors."""
+    return math.acos(min(max(_dot(u, v), -1.0), 1.0))
 
 
-def _f_rot(axis: tuple, angle: float) -> tuple:
+def _about(axis: tuple, angle: float) -> tuple:
+    """The rotation by `angle` about the unit `axis`, (x, y, z, w)."""
     s = math.sin(0.5 * angle)
     return (axis[0] * s, axis[1] * s, axis[2] * s, math.cos(0.5 * angle))
 
 
-def _f_qbetween(u: tuple, v: tuple) -> tuple:
-    u, v = _f_unit(u)[0], _f_unit(v)[0]
-    w = 1.0 + _f_dot(u, v)
-    if w < 1e-9:
-        return (*_f_any_perpendicular(u), 0.0)
-    return _f_qnormalize((*_f_cross(u, v), w))
+def _between(u: tuple, v: tuple) -> tuple:
+    """Shortest-arc rotation taking direction u to direction v (any lengths > 0)."""
+    u, v = _unit(u)[0], _unit(v)[0]
+    w = 1.0 + _dot(u, v)
+    if w < 1e-9:  # opposite: a half turn about any perpendicular
+        return (*_any_perpendicular(u), 0.0)
+    return quat_normalize_floats((*_cross(u, v), w))
 
 
-def _f_qnormalize(q: tuple) -> tuple:
-    x, y, z, w = q
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    return (x / n, y / n, z / n, w / n)
-
-
-def _f_any_perpendicular(v: tuple) -> tuple:
+def _any_perpendicular(v: tuple) -> tuple:
     trial = (1.0, 0.0, 0.0) if abs(v[0]) < 0.9 else (0.0, 1.0, 0.0)
-    return _f_unit(_f_cross(v, trial))[0]
+    return _unit(_cross(v, trial))[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -414,7 +290,7 @@ class FootContactIK:
             prev = self._prev_foot[i]
             if planted and self._in_contact[i] and prev is not None:
                 target = (keep * prev[0] + blend * px, keep * prev[1] + blend * py, keep * prev[2] + blend * pz)
-                (dx, dy, dz), n = _f_unit((target[0] - px, target[1] - py, target[2] - pz))
+                (dx, dy, dz), n = _unit((target[0] - px, target[1] - py, target[2] - pz))
                 if n > reach:  # bounded: the lock slides with the network's foot
                     target = (px + dx * reach, py + dy * reach, pz + dz * reach)
                 out.append(target)
@@ -448,20 +324,21 @@ class FootContactIK:
             foot_out = predicted[i]
             if active[i]:
                 a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
-                hip_rot, knee_rot = _two_bone_ik_floats(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
+                hip_rot, knee_rot = _two_bone_ik(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
                                                         self._pole(g_pos, g_rot, leg, l_off))
                 rows += [leg.upper, leg.lower, leg.foot]
-                rots += [quat_mul_floats(_qinv_f(g_rot[self._parents[leg.upper]]), hip_rot),
-                         quat_mul_floats(_qinv_f(hip_rot), knee_rot),
-                         quat_mul_floats(_qinv_f(knee_rot), g_rot[leg.foot])]  # the foot keeps its global rotation
-                knee = _f_add(a, quat_apply_floats(hip_rot, l_off[leg.lower]))
-                foot_out = _f_add(knee, quat_apply_floats(knee_rot, l_off[leg.foot]))
+                # the foot keeps its global rotation
+                rots += [quat_mul_floats(quat_inv_floats(g_rot[self._parents[leg.upper]]), hip_rot),
+                         quat_mul_floats(quat_inv_floats(hip_rot), knee_rot),
+                         quat_mul_floats(quat_inv_floats(knee_rot), g_rot[leg.foot])]
+                knee = _add(a, quat_apply_floats(hip_rot, l_off[leg.lower]))
+                foot_out = _add(knee, quat_apply_floats(knee_rot, l_off[leg.foot]))
                 joints += [leg.upper, leg.lower, leg.foot]
                 places += [a, knee, foot_out]
                 if leg.toes is not None:
                     joints.append(leg.toes)
-                    places.append(_f_add(foot_out, quat_apply_floats(g_rot[leg.foot], l_off[leg.toes])))
-            self._gap[i] = _f_sub(foot_out, predicted[i])
+                    places.append(_add(foot_out, quat_apply_floats(g_rot[leg.foot], l_off[leg.toes])))
+            self._gap[i] = _sub(foot_out, predicted[i])
             self._prev_foot[i] = foot_out
             self._in_contact[i] = contacts[i] > self.confidence
         new_rot = rotations.copy()
@@ -481,120 +358,23 @@ class FootContactIK:
             if p < 0:
                 g_pos[j], g_rot[j] = tuple(local), tuple(rotations[j])
             else:
-                g_pos[j] = _f_add(g_pos[p], quat_apply_floats(g_rot[p], local))
+                g_pos[j] = _add(g_pos[p], quat_apply_floats(g_rot[p], local))
                 g_rot[j] = quat_mul_floats(g_rot[p], rotations[j])
         return g_pos, g_rot
 
     def _pole(self, g_pos: dict, g_rot: dict, leg: LegChain, offsets: list) -> tuple:
         """Where the knee points now; for a straight leg, the way the toes point."""
         a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
-        foot_line = _f_unit(_f_sub(c, a))[0]
-        ba = _f_sub(b, a)
-        k = _f_dot(ba, foot_line)
+        foot_line = _unit(_sub(c, a))[0]
+        ba = _sub(b, a)
+        k = _dot(ba, foot_line)
         bend = (ba[0] - k * foot_line[0], ba[1] - k * foot_line[1], ba[2] - k * foot_line[2])
-        thigh = _f_unit(ba)[1]
-        if _f_unit(bend)[1] > 0.01 * thigh:
-            return b
-        forward = quat_apply_floats(g_rot[leg.foot], offsets[leg.toes]) if leg.toes is not None else (0.0, 0.0, 1.0)
-        u = _f_unit(forward)[0]
-        return (b[0] + u[0] * thigh, b[1] + u[1] * thigh, b[2] + u[2] * thigh)
-
-
-class FootContactIKNaive(FootContactIK):
-    """`FootContactIK` on (3,) and (4,) arrays with `two_bone_ik_naive`: the reference the fast
-    class is tested against."""
-
-    def reset(self) -> None:
-        self._prev_foot: list[np.ndarray | None] = [None, None]  # last output foot position (3,)
-        self._in_contact = [False, False]
-        self._gap = [np.zeros(3), np.zeros(3)]  # output - predicted foot, while releasing
-
-    def targets(self, predicted_feet: np.ndarray, contacts: np.ndarray) -> tuple[list[np.ndarray], list[bool]]:
-        """Foot targets (2 x (3,)) from the predicted feet (2, 3) and the contacts (2,); advances
-        nothing (apply() records the state)."""
-        out, active = [], []
-        for i in range(2):
-            pred = predicted_feet[i]
-            planted = bool(contacts[i] > self.confidence)
-            prev = self._prev_foot[i]
-            if planted and self._in_contact[i] and prev is not None:
-                target = (1.0 - self.blend) * prev + self.blend * pred
-                d, n = _unit(target - pred)
-                if n > self.max_correction:  # bounded: the lock slides with the network's foot
-                    target = pred + d * self.max_correction
-                out.append(target)
-                active.append(True)
-            elif planted:
-                out.append(pred.copy())  # onset: lock where the network put it
-                active.append(False)
-            else:
-                gap = self._gap[i] * (1.0 - self.release)  # at most max_correction: it was a held gap
-                if np.linalg.norm(gap) < 1e-5:
-                    gap = np.zeros(3)
-                out.append(pred + gap)
-                active.append(bool(np.any(gap != 0.0)))
-        return out, active
-
-    def apply(self, frame: Any) -> Any:
-        """A new PoseFrame with the legs solved; `frame` is left untouched.
-
-        Only the leg joints' rotations and positions change; the other positions are the frame's.
-        """
-        rotations, offsets, contacts, root = _checked_arrays(frame, self.skeleton.n_joints)
-        g_pos, g_rot = self._leg_fk(root, offsets, rotations)
-        predicted = np.stack([g_pos[leg.foot] for leg in self.legs])
-        targets, active = self.targets(predicted, contacts)
-
-        new_rot = rotations.copy()
-        new_pos = np.array(frame.positions, dtype=np.float64)
-        for i, leg in enumerate(self.legs):
-            foot_out = predicted[i]
-            if active[i]:
-                a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
-                hip_rot, knee_rot = two_bone_ik_naive(a, b, c, g_rot[leg.upper], g_rot[leg.lower], targets[i],
-                                                self._pole(g_pos, g_rot, leg, offsets))
-                new_rot[leg.upper] = _qmul(_qinv(g_rot[self.skeleton.parents[leg.upper]]), hip_rot)
-                new_rot[leg.lower] = _qmul(_qinv(hip_rot), knee_rot)
-                new_rot[leg.foot] = _qmul(_qinv(knee_rot), g_rot[leg.foot])  # keep its global rotation
-                new_pos[leg.upper] = a
-                new_pos[leg.lower] = a + quat_apply_one(hip_rot, offsets[leg.lower])
-                new_pos[leg.foot] = new_pos[leg.lower] + quat_apply_one(knee_rot, offsets[leg.foot])
-                if leg.toes is not None:
-                    new_pos[leg.toes] = new_pos[leg.foot] + quat_apply_one(g_rot[leg.foot], offsets[leg.toes])
-                foot_out = new_pos[leg.foot]
-            self._gap[i] = foot_out - predicted[i]
-            self._prev_foot[i] = foot_out.copy()
-            self._in_contact[i] = bool(contacts[i] > self.confidence)
-        return dataclasses.replace(frame, rotations=new_rot, positions=new_pos)
-
-    def _leg_fk(self, root: np.ndarray, offsets: np.ndarray, rotations: np.ndarray) -> tuple[dict, dict]:
-        """Global positions and rotations of the legs and their ancestors only (a dict per joint)."""
-        g_pos: dict[int, np.ndarray] = {}
-        g_rot: dict[int, np.ndarray] = {}
-        hips = self._hips
-        for j in self._chain:
-            p = self.skeleton.parents[j]
-            local = root if j == hips else offsets[j]
-            if p < 0:
-                g_pos[j], g_rot[j] = local, rotations[j]
-            else:
-                g_pos[j] = g_pos[p] + quat_apply_one(g_rot[p], local)
-                g_rot[j] = _qmul(g_rot[p], rotations[j])
-        return g_pos, g_rot
-
-    def _pole(self, g_pos: dict, g_rot: dict, leg: LegChain, offsets: np.ndarray) -> np.ndarray:
-        """Where the knee points now; for a straight leg, the way the toes point."""
-        a, b, c = g_pos[leg.upper], g_pos[leg.lower], g_pos[leg.foot]
-        foot_line = _unit(c - a)[0]
-        bend = (b - a) - np.dot(b - a, foot_line) * foot_line
-        thigh = _unit(b - a)[1]
+        thigh = _unit(ba)[1]
         if _unit(bend)[1] > 0.01 * thigh:
             return b
-        if leg.toes is not None:
-            forward = quat_apply_one(g_rot[leg.foot], offsets[leg.toes])
-        else:
-            forward = np.array([0.0, 0.0, 1.0])
-        return b + _unit(forward)[0] * thigh
+        forward = quat_apply_floats(g_rot[leg.foot], offsets[leg.toes]) if leg.toes is not None else (0.0, 0.0, 1.0)
+        u = _unit(forward)[0]
+        return (b[0] + u[0] * thigh, b[1] + u[1] * thigh, b[2] + u[2] * thigh)
 
 
 def leg_reach(skeleton: Skeleton, offsets: np.ndarray | None = None, side: str = "L") -> float:

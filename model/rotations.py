@@ -61,11 +61,8 @@ def quat_apply_one(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     numpy's broadcasting path costs tens of microseconds on single vectors; the live per-frame
     code (IK, the stream's root) calls this instead.
     """
-    x, y, z, w = np.asarray(q, dtype=np.float64).tolist()
-    vx, vy, vz = np.asarray(v, dtype=np.float64).tolist()
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return np.array([vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
-                     vz + w * tz + (x * ty - y * tx)])
+    return np.array(quat_apply_floats(np.asarray(q, dtype=np.float64).tolist(),
+                                      np.asarray(v, dtype=np.float64).tolist()))
 
 
 def quat_canonical(q: np.ndarray) -> np.ndarray:
@@ -82,19 +79,37 @@ def quat_unroll(q: np.ndarray, axis: int = 0) -> np.ndarray:
     return np.moveaxis(q, 0, axis)
 
 
+# The rotation matrix of a unit quaternion is linear in its outer product q q^T (16 terms): one
+# product and one matrix multiplication instead of eighteen array operations.
+_MATRIX_OF_OUTER = np.zeros((16, 9))
+for _row, _terms in enumerate((((5, -2), (10, -2)), ((1, 2), (11, -2)), ((2, 2), (7, 2)),
+                               ((1, 2), (11, 2)), ((0, -2), (10, -2)), ((6, 2), (3, -2)),
+                               ((2, 2), (7, -2)), ((6, 2), (3, 2)), ((0, -2), (5, -2)))):
+    for _k, _c in _terms:
+        _MATRIX_OF_OUTER[_k, _row] = _c
+_EYE_FLAT = np.eye(3).ravel()
+
+
 def matrix_from_quat(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
-    m = np.stack(
-        [
-            1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
-            2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
-            2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
-        ],
-        axis=-1,
-    )
-    return m.reshape(q.shape[:-1] + (3, 3))
+    """(..., 4) unit quaternions -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, dtype=np.float64)
+    outer = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
+    return (outer @ _MATRIX_OF_OUTER + _EYE_FLAT).reshape(q.shape[:-1] + (3, 3))
+
+
+_LEFT_INDEX = np.array([[3, 2, 1, 0], [2, 3, 0, 1], [1, 0, 3, 2], [0, 1, 2, 3]])
+_LEFT_SIGN = np.array([[1.0, -1, 1, 1], [1, 1, -1, 1], [-1, 1, 1, 1], [-1, -1, -1, 1]])
+
+
+def quat_left_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices L with L @ p = q ⊗ p, for (..., 4) q: one q applied to many p
+    (``quat_mul_left``). Row x is (w, -z, y, x), y (z, w, -x, y), z (-y, x, w, z), w (-x, -y, -z, w)."""
+    return q[..., _LEFT_INDEX] * _LEFT_SIGN
+
+
+def quat_mul_left(left: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """q ⊗ p for ``left = quat_left_matrix(q)``: (..., 4, 4), (..., 4) -> (..., 4)."""
+    return np.einsum("...ik,...k->...i", left, p)
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:
@@ -276,9 +291,8 @@ def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # --- One rotation on Python floats ---------------------------------------------------------------
 # The live path turns one pose a frame, 22 joints: there numpy's per-call cost (microseconds)
 # outweighs the arithmetic, and these tuple-in, tuple-out twins of the functions above run
-# joint by joint on floats instead. Matrices are 9-tuples, row-major. They do the same
-# operations in the same order as the array versions, which are the references they are tested
-# against (same bits but for the last place of a normalisation).
+# joint by joint on floats instead. Matrices are 9-tuples, row-major. The array versions are the
+# references they are tested against (equal within 1e-9).
 
 
 def quat_mul_floats(a: tuple, b: tuple) -> tuple:
@@ -287,6 +301,18 @@ def quat_mul_floats(a: tuple, b: tuple) -> tuple:
     bx, by, bz, bw = b
     return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
             aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+
+
+def quat_inv_floats(q: tuple) -> tuple:
+    """`quat_inv` of one unit quaternion."""
+    return (-q[0], -q[1], -q[2], q[3])
+
+
+def quat_normalize_floats(q: tuple) -> tuple:
+    """`quat_normalize` of one quaternion."""
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
 
 
 def quat_apply_floats(q: tuple, v: tuple) -> tuple:

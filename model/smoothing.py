@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.kinematics import fk_positions_quats_floats, fk_tree, forward_kinematics
-from model.pose import HIPS, PoseFrame, local_translations
-from model.rotations import quat_angle, quat_apply_floats, quat_slerp
+from model.kinematics import fk_positions_quats_floats, fk_tree
+from model.pose import HIPS, PoseFrame
+from model.rotations import quat_apply_floats
 from model.skeleton import Skeleton
 
 
@@ -96,8 +96,8 @@ class PoseSmoother:
         if taken is None:
             return frame
         rot, root, offsets = taken
-        # quat_angle and quat_slerp of `PoseSmootherNaive`, sharing the angle between old and new: the
-        # same operations on the same values, (J,) where they had (J, 1).
+        # `quat_angle` and `quat_slerp` in one pass, sharing the angle between the last output
+        # and the new rotation (the tests hold the result to theirs).
         prev = self._rot
         dot = np.sum(prev * rot, axis=-1)  # (J,)
         theta = np.arccos(np.clip(np.abs(dot), -1.0, 1.0))  # half the angle from the last output
@@ -133,29 +133,3 @@ class PoseSmoother:
         r0, r1, r2 = self._root.tolist()
         l_trans[0] = (r0 - hx, r1 - hy, r2 - hz)
         return np.array(fk_positions_quats_floats(self._tree, l_trans, rotations))
-
-
-class PoseSmootherNaive(PoseSmoother):
-    """`PoseSmoother` with whole-array numpy steps: the reference the fast `apply` is tested against."""
-
-    def apply(self, frame: PoseFrame) -> PoseFrame:
-        c, dt = self.config, self.dt
-        taken = self._take(frame)
-        if taken is None:
-            return frame
-        rot, root, offsets = taken
-        a_d = self._a_d
-        speed = quat_angle(self._rot, rot) / dt  # (J,)
-        self._rot_speed = self._rot_speed + a_d * (speed - self._rot_speed)
-        a = _alpha(c.min_cutoff + c.beta * self._rot_speed, dt)  # (J,)
-        self._rot = quat_slerp(self._rot, rot, a)
-        root_speed = float(np.linalg.norm(root - self._root)) / dt
-        self._root_speed += a_d * (root_speed - self._root_speed)
-        self._root = self._root + _alpha(c.root_min_cutoff + c.root_beta * self._root_speed, dt) * (root - self._root)
-        self._offsets = self._offsets + c.offsets_alpha * (offsets - self._offsets)
-        l_trans = local_translations(self._root, self._rot, self._offsets, root="floor")
-        positions, _ = forward_kinematics(self.skeleton.parents, l_trans, self._rot)
-        return dataclasses.replace(
-            frame, rotations=self._rot.copy(), root_position=self._root.copy(), offsets=self._offsets.copy(),
-            positions=positions,
-        )

@@ -7,7 +7,7 @@ import pytest
 
 from model.ik import FootContactIK, LegChain, leg_reach, two_bone_ik
 from model.kinematics import forward_kinematics
-from model.rotations import quat_angle, quat_apply, quat_from_axis_angle, quat_mul
+from model.rotations import quat_angle, quat_apply, quat_between, quat_from_axis_angle, quat_mul, quat_normalize
 from model.runtime import PoseFrame
 from model.skeleton import bandai_skeleton, bandai_tpose_rotations
 
@@ -279,9 +279,54 @@ def test_ik_reduces_sliding_on_a_noisy_mocap_walk(shared_clips):
     assert m_ik["joint_pos_cm"] < m_raw["joint_pos_cm"] + 1.0
 
 
-def test_two_bone_ik_agrees_with_the_naive_one():
-    from model.ik import two_bone_ik_naive
+def _reference_two_bone_ik(a, b, c, hip_rot, knee_rot, t, pole, eps=1e-6):
+    """The solver's three steps in whole-array numpy on `model.rotations`: the reference."""
+    def unit(v):
+        n = np.linalg.norm(v)
+        return (v / n if n > 1e-9 else np.zeros(3)), n
 
+    def angle(u, v):
+        return np.arccos(np.clip(u @ v, -1.0, 1.0))
+
+    def about(axis, phi):
+        return quat_from_axis_angle(axis * phi) if abs(phi) > 0 else np.array([0.0, 0.0, 0.0, 1.0])
+
+    (ab, l_ab), (bc, l_bc), (ac, l_ac) = unit(b - a), unit(c - b), unit(c - a)
+    at, l_at = unit(t - a)
+    if l_at < 1e-9:
+        at = ac if l_ac > 1e-9 else ab
+    l_at = np.clip(l_at, abs(l_ab - l_bc) + eps, l_ab + l_bc - eps)
+    axis, n = unit(np.cross(c - a, b - a))
+    if n < 1e-6 * l_ab * l_bc:
+        if pole is not None:
+            axis, n = unit(np.cross(c - a, pole - a))
+        if n < 1e-9:
+            trial = np.array([1.0, 0, 0]) if abs(ac[0]) < 0.9 else np.array([0.0, 1, 0])
+            axis = unit(np.cross(ac if l_ac > 1e-9 else ab, trial))[0]
+    hip_now = angle(ac, ab) if l_ac > 1e-9 else 0.0
+    hip_new = np.arccos(np.clip((l_ab**2 + l_at**2 - l_bc**2) / (2 * l_ab * l_at), -1, 1))
+    knee_new = np.arccos(np.clip((l_ab**2 + l_bc**2 - l_at**2) / (2 * l_ab * l_bc), -1, 1))
+    r_hip, r_knee = about(axis, hip_new - hip_now), about(axis, knee_new - angle(-ab, bc))
+    hip_rot, knee_rot = quat_mul(r_hip, hip_rot), quat_mul(r_knee, quat_mul(r_hip, knee_rot))
+    knee = a + quat_apply(r_hip, b - a)
+    foot = knee + quat_apply(quat_mul(r_knee, r_hip), c - b)
+    r_swing = quat_between(foot - a, at)
+    hip_rot, knee_rot = quat_mul(r_swing, hip_rot), quat_mul(r_swing, knee_rot)
+    knee = a + quat_apply(r_swing, knee - a)
+    if pole is not None:
+        k_dir, k_n = unit((knee - a) - ((knee - a) @ at) * at)
+        p_dir, p_n = unit((pole - a) - ((pole - a) @ at) * at)
+        if k_n > 1e-6 and p_n > 1e-6:
+            r_twist = about(at, np.arctan2(np.cross(k_dir, p_dir) @ at, k_dir @ p_dir))
+            hip_rot, knee_rot = quat_mul(r_twist, hip_rot), quat_mul(r_twist, knee_rot)
+    return quat_normalize(hip_rot), quat_normalize(knee_rot)
+
+
+def _same_rotation(got, want):
+    return min(np.abs(got - want).max(), np.abs(got + want).max())
+
+
+def test_two_bone_ik_agrees_with_the_numpy_reference():
     rng = np.random.default_rng(7)
     straight = bandai_tpose_rotations().copy()
     for k in range(60):
@@ -293,28 +338,38 @@ def test_two_bone_ik_agrees_with_the_naive_one():
             target = a.copy()  # on the hip
         pole = None if k % 4 == 0 else b + rng.normal(size=3) * 0.3
         args = (a, b, c, g_rot[LEG_L.upper], g_rot[LEG_L.lower], target, pole)
-        for got, want in zip(two_bone_ik(*args), two_bone_ik_naive(*args), strict=True):
-            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        for got, want in zip(two_bone_ik(*args), _reference_two_bone_ik(*args), strict=True):
+            assert _same_rotation(got, want) < 1e-9, (k, got, want)
 
 
 @pytest.mark.parametrize("settings", [{}, {"blend": 0.1, "max_correction": 0.05}, {"blend": 0.0, "release": 1.0},
                                       {"confidence": 0.8, "max_correction": 0.2}])
-def test_fast_ik_agrees_with_the_naive_one(settings):
-    from model.ik import FootContactIKNaive
-
+def test_solved_frames_are_their_own_forward_kinematics_and_keep_everything_else(settings):
+    """Each output frame against the numpy core: positions are the FK of its rotations (1e-9),
+    only the leg joints' rotations change, a foot keeps its global rotation, and a locked foot
+    is where ``targets`` put it when it is in reach."""
     rng = np.random.default_rng(2)
-    fast, naive = FootContactIK(SK, **settings), FootContactIKNaive(SK, **settings)
+    ik = FootContactIK(SK, **settings)
     rot = _standing(0.35)
+    legs = {j for leg in (LEG_L, LEG_R) for j in (leg.upper, leg.lower, leg.foot)}
+    solved = 0
     for t in range(40):
         if t == 25:
-            fast.reset()
-            naive.reset()
+            ik.reset()
         root = np.array([0.01 * t, 0.87, 0.004 * t]) + rng.normal(scale=0.01, size=3)
         contacts = rng.choice([0.0, 0.6, 0.9, 1.0], size=2) if t % 9 else np.zeros(2)
         f = _frame(root, rot if t % 13 else bandai_tpose_rotations().copy(), contacts)
-        got, want = fast.apply(f), naive.apply(f)
-        np.testing.assert_allclose(got.rotations, want.rotations, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(got.positions, want.positions, rtol=0, atol=1e-12)
         feet = f.positions[[LEG_L.foot, LEG_R.foot]]
-        for a, b in zip(fast.targets(feet, contacts)[0], naive.targets(feet, contacts)[0], strict=True):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+        targets, active = ik.targets(feet, contacts)
+        got = ik.apply(f)
+        pos, g_rot = _fk(root, got.rotations)
+        np.testing.assert_allclose(got.positions, pos, rtol=0, atol=1e-9)
+        _, g_rot_in = _fk(root, f.rotations)
+        others = [j for j in range(SK.n_joints) if j not in legs]
+        np.testing.assert_array_equal(got.rotations[others], f.rotations[others])
+        for side, leg, target, on in zip("LR", (LEG_L, LEG_R), targets, active, strict=True):
+            assert _same_rotation(g_rot[leg.foot], g_rot_in[leg.foot]) < 1e-9
+            if on and np.linalg.norm(target - got.positions[leg.upper]) < leg_reach(SK, side=side) - 1e-3:
+                solved += 1
+                np.testing.assert_allclose(got.positions[leg.foot], target, rtol=0, atol=1e-9)
+    assert solved > 0

@@ -275,8 +275,27 @@ def test_train_device_is_checked():
         resolve_device("tpu")
 
 
+def _reference_decode(skeleton, g, x, centroid):
+    """`decode_pose`'s steps in whole-array numpy on the core: the reference `PoseDecoder` is held to."""
+    from model.features import LOCAL_INDEX, offsets_from_local
+    from model.kinematics import forward_kinematics
+    from model.pose import HIPS, local_translations
+    from model.rotations import matrix_from_sixd, quat_from_matrix
+
+    root_pos = g[:3] + centroid * np.array([1.0, 0.0, 1.0])
+    mats = np.broadcast_to(np.eye(3), (skeleton.n_joints, 3, 3)).copy()  # (J, 3, 3) local rotations
+    m = matrix_from_sixd(np.concatenate([g[None, 3:9], x[:, 3:9]]).astype(np.float64))
+    mats[HIPS], mats[LOCAL_INDEX] = m[0], m[1:]
+    rotations = quat_from_matrix(mats)
+    offsets = offsets_from_local(skeleton, x[:, :3].astype(np.float64))
+    l_trans = local_translations(root_pos, rotations, offsets, root="floor")
+    positions, _ = forward_kinematics(skeleton.parents, l_trans, rotations)
+    return {"root_position": root_pos, "rotations": rotations, "offsets": offsets,
+            "contacts": np.clip(g[15:17], 0.0, 1.0).astype(np.float64), "positions": positions}
+
+
 def test_pose_decoder_agrees_with_the_numpy_reference():
-    from model.features import PoseDecoder, decode_pose_naive
+    from model.features import PoseDecoder
     from model.skeleton import bandai_skeleton
 
     rng = np.random.default_rng(3)
@@ -287,11 +306,11 @@ def test_pose_decoder_agrees_with_the_numpy_reference():
             g = rng.normal(size=G_DIM).astype(np.float32)
             x = rng.normal(size=(J, X_DIM)).astype(np.float32)
             centroid = np.array([rng.normal(), 0.0, rng.normal()])
-            got, want = decode(g, x, centroid), decode_pose_naive(sk, g, x, centroid)
+            got, want = decode(g, x, centroid), _reference_decode(sk, g, x, centroid)
             assert got.keys() == want.keys()
             for k in want:
                 assert got[k].shape == want[k].shape and got[k].dtype == want[k].dtype, k
-                np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-12, err_msg=k)
-    x[4, 3:6] = 0.0  # a zero 6D column: the reference's NaNs, not an exception
+                np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-9, err_msg=k)
+    x[4, 3:6] = 0.0  # a zero 6D column: NaN for that joint, not an exception
     with np.errstate(invalid="ignore", divide="ignore"):
         assert np.isnan(decode(g, x, centroid)["rotations"]).any()

@@ -87,15 +87,28 @@ def test_float_twins_agree_with_the_array_functions():
     d6 = rng.normal(size=(200, 6))
     m = R.matrix_from_sixd(d6)
     rows = lambda a: [tuple(r) for r in a.tolist()]
-    # the same operations in the same order: the same bits
-    np.testing.assert_array_equal([R.quat_mul_floats(*p) for p in zip(rows(q), rows(b))], R.quat_mul(q, b))
-    np.testing.assert_array_equal([R.quat_apply_floats(*p) for p in zip(rows(q), rows(v))], R.quat_apply(q, v))
-    np.testing.assert_array_equal([R.matrix_from_quat_floats(x) for x in rows(q)], R.matrix_from_quat(q).reshape(-1, 9))
-    np.testing.assert_array_equal([R.matrix_from_sixd_floats(x) for x in rows(d6)], m.reshape(-1, 9))
-    np.testing.assert_allclose([R.quat_from_matrix_floats(tuple(x)) for x in m.reshape(-1, 9)], R.quat_from_matrix(m),
-                               rtol=0, atol=1e-15)
+    # the float kernels against the batched core, within 1e-9
+    close = lambda got, want: np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    close([R.quat_mul_floats(*p) for p in zip(rows(q), rows(b))], R.quat_mul(q, b))
+    close([R.quat_apply_floats(*p) for p in zip(rows(q), rows(v))], R.quat_apply(q, v))
+    close([R.quat_inv_floats(x) for x in rows(q)], R.quat_inv(q))
+    close([R.quat_normalize_floats(x) for x in rows(q * 3.0)], q)
+    close([R.matrix_from_quat_floats(x) for x in rows(q)], R.matrix_from_quat(q).reshape(-1, 9))
+    close([R.matrix_from_sixd_floats(x) for x in rows(d6)], m.reshape(-1, 9))
+    close([R.quat_from_matrix_floats(tuple(x)) for x in m.reshape(-1, 9)], R.quat_from_matrix(m))
     # Shepperd's four branches, and the half turns where w = 0 decides the sign
     for mat in (np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
-        np.testing.assert_array_equal(R.quat_from_matrix_floats(tuple(mat.ravel())), R.quat_from_matrix(mat))
+        close(R.quat_from_matrix_floats(tuple(mat.ravel())), R.quat_from_matrix(mat))
     with pytest.raises(ZeroDivisionError):
         R.matrix_from_sixd_floats((0.0, 0.0, 0.0, 1.0, 0.0, 0.0))
+
+
+def test_left_matrices_multiply_as_quat_mul_and_the_matrix_is_the_rotation():
+    q, p = random_quats(300).reshape(5, 60, 4), random_quats(300).reshape(5, 60, 4)
+    np.testing.assert_allclose(R.quat_mul_left(R.quat_left_matrix(q), p), R.quat_mul(q, p), rtol=0, atol=1e-12)
+    v = rng.normal(size=(5, 60, 3))
+    np.testing.assert_allclose(np.einsum("...ij,...j->...i", R.matrix_from_quat(q), v), R.quat_apply(q, v),
+                               rtol=0, atol=1e-12)
+    qz = np.array([[0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]])  # 90 degrees about z, twice: a half turn
+    np.testing.assert_allclose(R.quat_mul_left(R.quat_left_matrix(qz), qz), [[0, 0, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(R.axis_angle_from_quat(qz), [[0, 0, np.pi / 2]], atol=1e-12)

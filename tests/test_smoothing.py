@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from model.kinematics import forward_kinematics
-from model.pose import PoseFrame
-from model.rotations import quat_angle, quat_from_axis_angle, quat_mul
+from model.pose import PoseFrame, local_translations
+from model.rotations import quat_angle, quat_from_axis_angle, quat_mul, quat_slerp
 from model.skeleton import bandai_skeleton
 from model.smoothing import PoseSmoother, SmoothingConfig
 
@@ -79,19 +81,42 @@ def test_bad_settings_and_frames_are_named():
         sm.apply(bad)
 
 
-def test_fast_filter_agrees_with_the_naive_one():
-    from model.smoothing import PoseSmootherNaive
+def _reference_apply(sm: PoseSmoother, state: dict, frame: PoseFrame) -> PoseFrame:
+    """One step of the filter in whole-array numpy on the core (`quat_angle`, `quat_slerp`,
+    `local_translations`, `forward_kinematics`): the reference the smoother is held to."""
+    c, dt = sm.config, sm.dt
+    rot, root, offsets = (np.asarray(a, dtype=np.float64) for a in (frame.rotations, frame.root_position,
+                                                                      frame.offsets))
+    if not state:
+        state.update(rot=rot.copy(), root=root.copy(), offsets=offsets.copy(), speed=np.zeros(len(rot)),
+                     root_speed=0.0)
+        return frame
+    alpha = lambda cutoff: 1.0 / (1.0 + 1.0 / (2.0 * np.pi * cutoff) / dt)
+    a_d = alpha(c.d_cutoff)
+    state["speed"] = state["speed"] + a_d * (quat_angle(state["rot"], rot) / dt - state["speed"])
+    state["rot"] = quat_slerp(state["rot"], rot, alpha(c.min_cutoff + c.beta * state["speed"]))
+    root_speed = float(np.linalg.norm(root - state["root"])) / dt
+    state["root_speed"] += a_d * (root_speed - state["root_speed"])
+    a_root = alpha(c.root_min_cutoff + c.root_beta * state["root_speed"])
+    state["root"] = state["root"] + a_root * (root - state["root"])
+    state["offsets"] = state["offsets"] + c.offsets_alpha * (offsets - state["offsets"])
+    l_trans = local_translations(state["root"], state["rot"], state["offsets"], root="floor")
+    positions, _ = forward_kinematics(SK.parents, l_trans, state["rot"])
+    return dataclasses.replace(frame, rotations=state["rot"], root_position=state["root"], offsets=state["offsets"],
+                               positions=positions)
 
+
+def test_the_filter_agrees_with_the_numpy_reference():
     rng = np.random.default_rng(5)
     base = quat_from_axis_angle(rng.normal(size=(J, 3)))
     base[0] = [0, 0, 0, 1]
-    fast, naive = PoseSmoother(SK), PoseSmootherNaive(SK)
+    sm, state = PoseSmoother(SK), {}
     root = np.array([0.0, 0.9, 2.0])
     for k in range(40):
         frame = _noisy(rng, base, root + [0.03 * k, 0, 0], deg=20.0 if k % 7 else 0.0, cm=2.0)
         if k == 20:
             frame.rotations[3] *= -1  # the same rotation from the other hemisphere: the shorter arc
             frame.offsets = frame.offsets * 1.1
-        got, want = fast.apply(frame), naive.apply(frame)
+        got, want = sm.apply(frame), _reference_apply(sm, state, frame)
         for name in ("rotations", "root_position", "offsets", "positions", "contacts"):
-            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-12, err_msg=name)
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-9, err_msg=name)

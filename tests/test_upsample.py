@@ -1,5 +1,5 @@
-"""tracker.upsample: the 60 Hz grid, the forecast's causality, the blend's continuity, each fast
-quaternion helper against its reference in model.rotations, and the commands that write 60 Hz."""
+"""tracker.upsample: the 60 Hz grid, the forecast's causality, the blend's continuity, and the
+commands that write 60 Hz."""
 
 from __future__ import annotations
 
@@ -11,8 +11,6 @@ import pytest
 
 from model.pose import PoseFrame
 from model.rotations import (
-    axis_angle_from_quat,
-    matrix_from_quat,
     quat_from_axis_angle,
     quat_mul,
     quat_normalize,
@@ -25,12 +23,7 @@ from tracker.upsample import (
     LearnedForecaster,
     Upsampler,
     display_rate_poses,
-    exp_map,
-    left_matrices,
-    log_map,
     make_upsampler,
-    qmul,
-    rotation_matrices,
     upsample_poses,
 )
 
@@ -62,26 +55,6 @@ def _motion(n: int, *, seed: int = 0, rate: float = 20.0, t0: float = 3.0) -> li
         aa[0] = 0.0
         out.append((t, _pose([0.4 * t, 0.9 + 0.02 * np.sin(5 * t), 1.0], quat_from_axis_angle(aa))))
     return out
-
-
-# --- the fast helpers against model.rotations --------------------------------------------------------
-
-
-def test_fast_quaternion_helpers_match_the_reference():
-    rng = np.random.default_rng(1)
-    q = quat_normalize(rng.normal(size=(5, J, 4)))
-    p = quat_normalize(rng.normal(size=(5, J, 4)))
-    np.testing.assert_allclose(qmul(left_matrices(q), p), quat_mul(q, p), atol=1e-12)
-    np.testing.assert_allclose(rotation_matrices(q), matrix_from_quat(q), atol=1e-12)
-    u = rng.normal(size=(J, 3))
-    u[0] = 0.0
-    np.testing.assert_allclose(exp_map(u), quat_from_axis_angle(u), atol=1e-12)
-    np.testing.assert_allclose(log_map(exp_map(u * 0.5)), axis_angle_from_quat(quat_from_axis_angle(u * 0.5)),
-                               atol=1e-12)
-    # a hand-made case: 90 degrees about z, twice, is 180 degrees
-    qz = np.array([[0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]])
-    np.testing.assert_allclose(qmul(left_matrices(qz), qz), [[0, 0, 1, 0]], atol=1e-12)
-    np.testing.assert_allclose(log_map(qz), [[0, 0, np.pi / 2]], atol=1e-12)
 
 
 # --- the grid ------------------------------------------------------------------------------------------

@@ -51,7 +51,15 @@ from scipy.special import erf
 
 from model.kinematics import fk_positions_quats_floats, fk_tree
 from model.pose import HIPS, PoseFrame
-from model.rotations import quat_conj, quat_normalize
+from model.rotations import (
+    axis_angle_from_quat,
+    matrix_from_quat,
+    quat_conj,
+    quat_from_axis_angle,
+    quat_left_matrix,
+    quat_mul_left,
+    quat_normalize,
+)
 
 RATE_HZ = 60.0  # the display rate of the upsampled stream
 SENSOR_HZ = 20.0  # the rate the forecasters are made for
@@ -79,57 +87,9 @@ class KeyPose:
                    np.asarray(pose.offsets, dtype=np.float64), np.asarray(pose.contacts, dtype=np.float64))
 
 
-_L_INDEX = np.array([[3, 2, 1, 0], [2, 3, 0, 1], [1, 0, 3, 2], [0, 1, 2, 3]])
-_L_SIGN = np.array([[1.0, -1, 1, 1], [1, 1, -1, 1], [-1, 1, 1, 1], [-1, -1, -1, 1]])
-
-
-def left_matrices(q: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) matrices L with L @ p = q * p (xyzw), for (..., 4) q: the products of many
-    joints in one einsum (``qmul``). Row x is (w, -z, y, x), y (z, w, -x, y), z (-y, x, w, z),
-    w (-x, -y, -z, w)."""
-    return q[..., _L_INDEX] * _L_SIGN
-
-
-# the rotation matrix of a unit quaternion is linear in its outer product q q^T (16 terms)
-_M_OF_OUTER = np.zeros((16, 9))
-for _row, _terms in enumerate((((5, -2), (10, -2)), ((1, 2), (11, -2)), ((2, 2), (7, 2)),
-                               ((1, 2), (11, 2)), ((0, -2), (10, -2)), ((6, 2), (3, -2)),
-                               ((2, 2), (7, -2)), ((6, 2), (3, 2)), ((0, -2), (5, -2)))):
-    for _k, _c in _terms:
-        _M_OF_OUTER[_k, _row] = _c
-_EYE_FLAT = np.eye(3).ravel()
-
-
-def rotation_matrices(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions -> (..., 3, 3) matrices (``matrix_from_quat``, in three calls)."""
-    outer = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
-    return (outer @ _M_OF_OUTER + _EYE_FLAT).reshape(q.shape[:-1] + (3, 3))
-
-
-def qmul(left: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """q * p for L = left_matrices(q): (..., 4, 4), (..., 4) -> (..., 4)."""
-    return np.einsum("...ik,...k->...i", left, p)
-
-
-def exp_map(u: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors -> (..., 4) unit quaternions (``quat_from_axis_angle``, fewer calls)."""
-    angle = np.sqrt(np.einsum("...i,...i->...", u, u))[..., None]  # (..., 1)
-    half = 0.5 * angle
-    k = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, 1e-12), 0.5)
-    return np.concatenate([u * k, np.cos(half)], axis=-1)
-
-
-def log_map(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions -> (..., 3) rotation vectors (``axis_angle_from_quat``, fewer calls)."""
-    q = q * np.where(q[..., 3:] < 0, -1.0, 1.0)
-    s = np.sqrt(np.einsum("...i,...i->...", q[..., :3], q[..., :3]))[..., None]
-    angle = 2.0 * np.arctan2(s, q[..., 3:])
-    return q[..., :3] * np.where(s > 1e-8, angle / np.maximum(s, 1e-12), 2.0)
-
-
 def log_delta(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) of q_from^-1 q_to: the delta in q_from's own frame."""
-    return log_map(qmul(left_matrices(quat_conj(q_from)), q_to))
+    return axis_angle_from_quat(quat_mul_left(quat_left_matrix(quat_conj(q_from)), q_to))
 
 
 class Forecaster(Protocol):
@@ -255,10 +215,10 @@ def forecast_features(times: np.ndarray, roots: np.ndarray, rotations: np.ndarra
     (B, steps, 3) root displacements in its heading frame; and that frame R (B, 3, 3)."""
     B = times.shape[0]
     rot1 = rotations[:, -1, 1:]  # (B, J-1, 4)
-    m1 = rotation_matrices(rot1)  # (B, J-1, 3, 3)
+    m1 = matrix_from_quat(rot1)  # (B, J-1, 3, 3)
     R = _headings(m1[:, 0])  # (B, 3, 3) heading -> world
-    inv1 = left_matrices(quat_conj(rot1))[:, None]  # (B, 1, J-1, 4, 4)
-    deltas = log_map(qmul(inv1, rotations[:, :-1, 1:]))  # (B, P-1, J-1, 3)
+    inv1 = quat_left_matrix(quat_conj(rot1))[:, None]  # (B, 1, J-1, 4, 4)
+    deltas = axis_angle_from_quat(quat_mul_left(inv1, rotations[:, :-1, 1:]))  # (B, P-1, J-1, 3)
     disp = np.einsum("bji,bpj->bpi", R, roots[:, :-1] - roots[:, -1:])  # (B, P-1, 3) R^T d
     sixd = m1[..., :, :2].reshape(B, -1)  # (B, (J-1)*6)
     x = np.concatenate([np.concatenate([deltas.reshape(B, cfg.past - 1, -1), disp], -1).reshape(B, -1),
@@ -477,15 +437,15 @@ class Upsampler:
             self._n = max(self._n, first)
         self.forecaster.observe(key)
         self._last, self._fresh = key, True
-        self._left = left_matrices(key.rotations)  # q1 * p for every joint
+        self._left = quat_left_matrix(key.rotations)  # q1 * p for every joint
         self._err = None
         hist = [h for h in self._shown_hist if self._n - h[0] <= 3]  # shown just before this step
         if len(hist) == 2 and not self.forecaster.continuous:
-            inv = left_matrices(quat_conj(key.rotations))
+            inv = quat_left_matrix(quat_conj(key.rotations))
             errs = []
             for m, root, rot in hist:
                 n_root, n_u = self.forecaster.tangent(self.grid_time(m) - t)
-                errs.append((root - n_root, log_map(qmul(inv, rot)) - n_u))
+                errs.append((root - n_root, axis_angle_from_quat(quat_mul_left(inv, rot)) - n_u))
             (m0, _, _), (m1, _, _) = hist
             gap = max(m1 - m0, 1)
             (r0, u0), (r1, u1) = errs
@@ -512,7 +472,7 @@ class Upsampler:
             u = u + w_e * e_u + w_v * v_u
         else:
             w_e = 0.0
-        return root, qmul(self._left, exp_map(u)), w_e
+        return root, quat_mul_left(self._left, quat_from_axis_angle(u)), w_e
 
     def next(self) -> UpsampledPose | None:
         """The next grid step, or None when it lies past ``max_horizon_s`` after the newest frame."""
