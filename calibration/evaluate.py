@@ -26,7 +26,7 @@ the window is ``--max-frames`` frames at 20 Hz, as many seconds at the sensor's 
 noise is drawn around the profile's (2/3 to 4/3 of it). ``--background`` picks the background
 model: auto (per beam for the ML-X grid, spherical bins for any other pattern), beam or spherical.
 
-Targets (issue 3): floor normal error <= 0.5°, height error <= 1 cm, precision >= 98 %,
+Targets: floor normal error <= 0.5°, height error <= 1 cm, precision >= 98 %,
 recall >= 95 %.
 """
 

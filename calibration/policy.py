@@ -159,14 +159,14 @@ def choose_background(frames, kind: str, *, spec: SensorSpec, profile: Any = Non
 
 
 def ground_for_profile(frames, profile, **ground_params):
-    """``estimate_ground`` for a profile: a fixed pattern other than the ML-X grid (rings, depth
-    pixels) is reduced to its ray-by-ray median first (``mean_frame``). A depth camera's floor 4-6 m away is
-    8-18 cm noisy (2 % at 4 m); averaged over 10 frames, its plane comes out within 0.02 degrees
-    and 0.1 cm where the raw frames gave up to 1.3 degrees and 9 cm. The ML-X keeps its tuned raw
-    estimate; the Mid-360 never fires a ray twice. A profile whose noise grows with range (the
-    depth cameras) has its plane refined with each ray weighted by its noise (``range_std``,
-    ``range_std_quadratic`` of ``estimate_ground``): orthogonal least squares let the far floor's
-    noise tilt the D455's plane by 0.35 degrees and move it 1.2 cm."""
+    """``estimate_ground`` for a profile. A fixed pattern other than the ML-X grid (rings, depth
+    pixels) fires along the same rays every frame, so its frames are first reduced to their
+    ray-by-ray median (``mean_frame``), which cuts the range noise by about the square root of
+    the frame count; the ML-X grid keeps its tuned raw estimate, and a non-repeating pattern has
+    no ray to take twice. A profile whose noise grows with range (the depth cameras) has its plane
+    refined with each ray weighted by its noise (``range_std``, ``range_std_quadratic`` of
+    ``estimate_ground``), so the far floor's noise does not tilt it. The figures:
+    docs/results/choices.md."""
     if getattr(profile, "range_std_quadratic", 0.0) > 0:
         # noise that grows with range (a depth camera's): each ray weighed by its noise
         # (calibration.ground.refine_plane_rays); a constant noise keeps orthogonal least squares
@@ -176,8 +176,8 @@ def ground_for_profile(frames, profile, **ground_params):
         try:
             return estimate_ground([mean_frame(frames)], **ground_params)
         except CalibrationError:
-            # One point a ray can leave too few on a floor seen only far away (a VLP-16 level at
-            # 1.6 m meets the floor beyond 6 m, with its lowest ring): the frames as they are.
+            # One point a ray can leave too few on a floor seen only far away, by the lowest ring
+            # of a sensor mounted level: the frames as they are.
             pass
     return estimate_ground(frames, **ground_params)
 

@@ -19,9 +19,8 @@ A bin the empty frames never sampled (between the sweeps of a sparse non-repeati
 between a depth camera's pixels where they fall off the azimuth/elevation grid) borrows the
 nearest cut among its ``neighbourhood`` bins around it. A bin with no room anywhere in its
 neighbourhood (an open door, the sky) has no background, and any return in it is foreground, as
-with a beam that never returned. (Taking the neighbourhood's minimum for every bin, sampled or
-not, was tried: on the ML-X it loses 2-4 points of recall at the feet and silhouette edges, and
-on the Mid-360 it loses more than it gains.)
+with a beam that never returned. A sampled bin keeps its own cut: the neighbourhood's minimum
+everywhere would cost recall at the feet and the silhouette's edges (docs/results/choices.md).
 
 A non-repeating pattern has one more failure: a new direction that lands on the near side of a
 depth edge (a table's rim, a coat stand) in a bin whose samples all came from the wall behind.
@@ -35,8 +34,8 @@ The room kept for that check is bounded, whatever the number of empty frames: on
 ``MAX_ROOM_POINTS`` of them (past that the cell grows until they fit, and ``room_voxel`` records
 the cell used; the 3D check's radius stays), and
 serialised rounded to 0.1 mm (``ROOM_DECIMALS``; a float32's shortest text is not what JSON
-writes). A Mid-360 room's calibration document was 7 MB for 10 empty frames and 20 MB for 400,
-past the server's 16 MiB PUT limit; see docs/calibration.md for the figures now.
+writes), so the calibration document stays under the server's PUT limit however long the
+capture (docs/calibration.md).
 
 Bins should be about one ray apart for a fixed pattern (each ray keeps its own bin) and a little
 finer than a frame's spacing for a non-repeating one (the empty frames together fill them):

@@ -1,9 +1,9 @@
-"""Bounded work per frame: which returns of a dense frame the segmenter examines (issue 16).
+"""Bounded work per frame: which returns of a dense frame the segmenter examines.
 
 The network takes 256 points of the person whatever the sensor, so a denser sensor must not cost
-more per frame. A depth camera's frame is 70,000-130,000 returns and a 128-ring LiDAR's 115,000;
-the world transform and the background test of every one of them cost 5-10 ms on one core, where
-the ML-X's 10,600 cost about 1. So a frame of more than ``max_returns`` returns is examined in two
+more per frame. A depth camera's or a 128-ring LiDAR's frame holds ten times the ML-X's returns,
+and the world transform and the background test cost per return (the figures:
+docs/results/choices.md). So a frame of more than ``max_returns`` returns is examined in two
 passes, both deterministic and spatially even:
 
 1. **coarse**: every k-th return, ``k = ceil(N / max_returns)`` (``stride``). Frames come in ray
@@ -17,10 +17,10 @@ passes, both deterministic and spatially even:
    direction (half-space tests, one dot product a plane and a return, no trigonometry). Every
    k2-th of them go through the same steps as the stride's: at most ``roi_returns``, and after
    the first frame only as many as should give about ``person_returns`` of the person's
-   (``Segmenter._next_wedge_budget``): a near person on a depth camera fills a third of the
-   wedge, and the clustering's cost grows with the person's returns, not the network's 256. A
-   360-degree sensor spends nearly all its rays on the room: a QT128 at k = 10 leaves 15-40
-   returns on a person, the wedge gives back most of the rest. While following, the stride
+   (``Segmenter._next_wedge_budget``): a near person can fill much of the wedge, and the
+   clustering's cost grows with the person's returns, not the network's 256. A 360-degree
+   sensor spends nearly all its rays on the room, so its stride leaves few returns on a person;
+   the wedge gives back most of the rest. While following, the stride
    itself thins to ``follow_returns`` (it only watches the rest of the room for someone new).
    On the frame a person is found with fewer than the network's 256 points, its own wedge's
    returns nearer than the room, above the floor and inside its box (grown by ``roi_pad``) join

@@ -281,7 +281,7 @@ class Recorder:
         if skeleton is not None:
             meta["skeleton"] = json.dumps(skeleton, separators=(",", ":"))
         profile = _sensor_profile(calibration)
-        if profile:  # the scan pattern (formats.profiles name), from the calibration (issue 16)
+        if profile:  # the scan pattern (a formats.profiles name), from the calibration
             meta["sensor_profile"] = profile
         meta.update(extra or {})
         self._writer.add_metadata(FORMAT, meta)

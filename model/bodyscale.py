@@ -1,8 +1,7 @@
 """Body scale from the observed cloud: the network's skeleton and pelvis height sized to the person.
 
 Out of its training bodies the network keeps the actors' proportions: for a tall performer it
-streams a short skeleton with the pelvis too low, for a small one the reverse (validation, random
-bodies of 1.41-2.0 m: the pelvis height off by up to 20 cm, the bones by 12-13 %). The points
+streams a short skeleton with the pelvis too low, for a small one the reverse. The points
 say how tall the person is, so each frame compares the top of the person's cloud (the 98th
 percentile of the valid points' heights above the floor) with the top of the predicted body (the
 higher of the head joint + `HEAD_TOP` and the hands + `HAND_TOP`, in the same pose, so a bow or
@@ -10,13 +9,8 @@ raised arms count on both sides). The scale is the running median of that ratio 
 (`window` frames; divided by `top_ratio`, the ratio measured on the actors' own bodies, where the
 true scale is 1), clamped to `limits`. The pose is scaled about the floor under the pelvis: bone
 offsets and the pelvis height times s, rotations and contacts untouched, so the feet stay on the
-floor and the avatar's proportions follow the person.
-
-Chosen on validation sides only (8 clips each, shipped weights, 200 frames): random bodies, style
-validation MJPE 11.95 -> 10.86 cm, pelvis 10.10 -> 7.89 cm, bones 11.9 -> 8.7 %; clip
-validation 13.06 -> 11.92 cm, pelvis 13.53 -> 8.23 cm; on the actors' own bodies it costs a
-little (8.07 -> 8.26 cm, pelvis 3.73 -> 4.46 cm), since there the network's size is already right
-and the cloud's top is a noisy ruler.
+floor and the avatar's proportions follow the person. It was chosen on validation sides only;
+what it gains on other bodies and costs on the actors' own: docs/results/choices.md.
 
 See `model.kinematics` for frames and units (world y up, floor at y = 0).
 """

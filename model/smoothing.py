@@ -9,8 +9,9 @@ is a slerp towards the new one by the filter's alpha. Bone offsets (the body's d
 do not change during a take) get a fixed slow low-pass; contacts pass through. Positions are
 recomputed by forward kinematics, so they stay consistent with the rotations.
 
-It runs between the model and the foot-contact IK (`tracker.LiveTracker`), in about 0.15 ms
-a frame (`movin bench`), and adds no frame of latency: it never waits for a future frame.
+It runs between the model and the foot-contact IK (`tracker.LiveTracker`), a fraction of a
+millisecond a frame (`movin bench` times it), and adds no frame of latency: it never waits for a
+future frame.
 """
 
 from __future__ import annotations

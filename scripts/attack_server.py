@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Attack a real ``movin serve`` on loopback the way a hostile or broken client would (issue 17).
+"""Attack a real ``movin serve`` on loopback the way a hostile or broken client would.
 
 The server runs in its own process with ``MOVIN_TOKEN`` set (the shipped weights); a reference
 sensor streams the virtual LiDAR (the bundled walk clip) at 20 Hz, calibrated over REST, and a pose
@@ -10,14 +10,14 @@ starve this process's clients), while the reference is measured:
    their statuses, the server's memory growth (RSS), the reference's poses/s meanwhile;
 2. one connection sending 95,000-point JSON frames as fast as it is let, then one sending the
    largest JSON frames the server parses (just under ``max_json_bytes``): the reference's poses/s;
-3. NaN / Infinity in the bounded fields and the calibration documents of the issue: the statuses;
+3. NaN / Infinity in the bounded fields and hostile calibration documents: the statuses;
    the three hostile JSON ingest frames: the error messages, and whether the connection is open;
 4. a request whose headers never end: how long until the server closes it;
 5. ``max_connections`` idle connections: what a new HTTP and a new WebSocket client get, and the
    reference's poses/s meanwhile;
 6. the server log: tracebacks and errors;
 
-and the faults of issue 26:
+and the faults users meet (``--phases new`` runs only these):
 
 7. a page on another origin against every WebSocket route and a REST write (and the server's own
    origin); with ``--browser``, the same from a real Chromium page served from another port, and
@@ -327,7 +327,7 @@ def headers_never_end(port: int, result: dict) -> None:
     sock.close()
 
 
-# --- issue 26: faults users meet ------------------------------------------------------------------------
+# --- faults users meet ------------------------------------------------------------------------------
 
 
 def _ws_handshake(port: int, path: str, extra: str = "") -> socket.socket:
@@ -550,7 +550,7 @@ async def fill_disk(ref: Reference, srv: Server, data_dir: Path, browser: bool =
 
 class FakeServer:
     """A websockets server on loopback (its own event loop on a thread) that logs each connection's
-    time; ``close_at_once``: it accepts, then closes with 1011 (the failure the issue measured);
+    time; ``close_at_once``: it accepts, then closes with 1011 (a server that accepts and drops at once);
     ``send_bytes``: it sends one message that big while it goes on reading the frames."""
 
     def __init__(self, port: int, close_at_once: bool, send_bytes: int = 0) -> None:
@@ -751,7 +751,7 @@ async def run(srv: Server, args) -> dict:
     slow_thread.start()
     report["baseline"] = await measure(ref, srv, args.seconds)
     print("baseline", report["baseline"], flush=True)
-    if args.phases == "new":  # only the faults of issue 26
+    if args.phases == "new":  # only the faults users meet (7-12)
         return await new_phases(ref, srv, args, report)
 
     proc = run_attack("bodies", srv.port)
@@ -782,7 +782,7 @@ async def run(srv: Server, args) -> dict:
 
 
 async def new_phases(ref: Reference, srv: Server, args, report: dict) -> dict:
-    """The faults of issue 26 (7-12 of the module docstring), the reference measured meanwhile."""
+    """The faults users meet (7-12 of the module docstring), the reference measured meanwhile."""
     for name, phase in (("origins", lambda: asyncio.to_thread(origins, srv)),
                         ("edges", lambda: asyncio.to_thread(edges, srv)),
                         ("bad_frames", lambda: bad_frames(srv)),
@@ -816,7 +816,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--attack", nargs="+", help=argparse.SUPPRESS)
     p.add_argument("--seconds", type=float, default=10.0, help="length of the baseline and the JSON floods")
     p.add_argument("--json-limits", choices=["on", "off"], default="on",
-                   help="off: max_json_bytes 4 MiB and no JSON budget (the server before issue 17)")
+                   help="off: max_json_bytes 4 MiB and no JSON budget (the server before its JSON budget)")
     p.add_argument("--max-json-bytes", type=int, help="the server's max_json_bytes (default: its own)")
     p.add_argument("--json-bytes-per-s", type=int, help="the server's json_bytes_per_s (default: its own)")
     p.add_argument("--json-points", type=int, default=None,
@@ -833,7 +833,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--send-port", type=int, default=18110)
     p.add_argument("--browser", action="store_true", help="the origin check from a real Chromium page")
     p.add_argument("--page-port", type=int, default=18150, help="where the other-origin page is served")
-    p.add_argument("--phases", choices=["all", "new"], default="all", help="new: only the faults of issue 26")
+    p.add_argument("--phases", choices=["all", "new"], default="all", help="new: only the faults users meet (7-12)")
     p.add_argument("--out", default=str(ROOT / "runs" / "attack_server.json"))
     args = p.parse_args(argv)
     if args.attack:

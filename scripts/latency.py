@@ -15,7 +15,7 @@ the Unity core at the first rendered frame whose playout time reaches that pose'
     to client     -> the first message made from it reaches a client (upsampling and fan-out included)
     playout       (Unity) that message's arrival -> the rendered frame that shows it
 
-``total`` is the sum without the integration (the issue's target: the 60 Hz path at p50 with 8
+``total`` is the sum without the integration (the target: the 60 Hz path at p50 with 8
 clients <= 40 ms); ``with integration`` adds it. Two cases, each with 8 clients on one sensor:
 
 - ``default``: the plain stream (what every client got before ``?rate=``), the Unity core playing

@@ -46,7 +46,7 @@ from server.errors import Conflict, Failed, InsufficientStorage, NotFound, stora
 from server.hub import Hub
 from server.limits import RequestGuard, body_limits
 from server.metrics import Metrics, labels
-from server.session import InvalidTransition, Session, SessionBusy, SessionState
+from server.session import CaptureState, InvalidTransition, Session, SessionBusy, SessionState
 from server.settings import Settings
 from tracker import Estimator, LiveTracker, PoseFilter, SegmenterFactory, load_estimator, make_body_scale, make_smoother
 from tracker.upsample import DEFAULT_METHOD, make_forecaster, make_upsampler
@@ -184,7 +184,7 @@ class Server:
             for session in self.sessions_list():
                 job = session.last_job()
                 if (session.source not in (None, "websocket") or session.ingest_owner is not None
-                        or (job is not None and job.status in ("capturing", "fitting"))
+                        or (job is not None and job.status.running)
                         or now - session.active_at() < self.settings.session_idle_s
                         or any(busy(session.sensor) for busy in self.busy)):
                     continue
@@ -347,7 +347,7 @@ class CaptureStatus(BaseModel):
     model_config = ConfigDict(extra="allow")
     id: str
     sensor: str
-    status: Literal["capturing", "fitting", "done", "failed", "cancelled"]
+    status: CaptureState
     frames: int
     captured: int
 
@@ -613,9 +613,9 @@ def _api(server: Server) -> APIRouter:
             while not job.done.is_set() and time.monotonic() < deadline:
                 await asyncio.sleep(0.02)
         info = job.describe()
-        if job.status == "failed":
+        if job.status == CaptureState.FAILED:
             raise HTTPException(507 if job.no_space else 422, f"background capture failed: {job.error}")
-        if job.status == "done":
+        if job.status == CaptureState.DONE:
             info["calibration"] = _summary(server, sensor, session.calibration)
             return info
         return JSONResponse(info, status_code=202)
@@ -637,7 +637,7 @@ def _api(server: Server) -> APIRouter:
 
 def _busy_guard(session: Session) -> None:
     job = session.last_job()
-    if job is not None and job.status in ("capturing", "fitting"):
+    if job is not None and job.status.running:
         raise HTTPException(409, f"sensor {session.sensor!r}: a calibration capture ({job.id}) is running")
 
 

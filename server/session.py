@@ -44,6 +44,20 @@ log = logging.getLogger(__name__)
 STALE_AFTER_S = 2.0  # a sensor that sent frames and then nothing for this long shows "stale": true
 
 
+class CaptureState(str, Enum):
+    """Where a calibration capture is: collecting frames, fitting them, or finished one way."""
+
+    CAPTURING = "capturing"
+    FITTING = "fitting"
+    DONE = "done"
+    FAILED = "failed"
+    CANCELLED = "cancelled"  # the server shut down before it finished
+
+    @property
+    def running(self) -> bool:
+        return self in (CaptureState.CAPTURING, CaptureState.FITTING)
+
+
 class SessionState(str, Enum):
     UNCALIBRATED = "uncalibrated"
     CALIBRATING = "calibrating"
@@ -117,7 +131,7 @@ class CaptureJob:
     background: bool
     params: dict[str, Any] = field(default_factory=dict)
     id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
-    status: str = "capturing"  # capturing | fitting | done | failed | cancelled
+    status: CaptureState = CaptureState.CAPTURING
     error: str | None = None
     captured: list[np.ndarray] = field(default_factory=list)
     created: float = field(default_factory=time.time)
@@ -128,7 +142,7 @@ class CaptureJob:
 
     def describe(self) -> dict[str, Any]:
         return {
-            "id": self.id, "sensor": self.sensor, "status": self.status, "error": self.error,
+            "id": self.id, "sensor": self.sensor, "status": self.status.value, "error": self.error,
             "frames": self.frames, "captured": len(self.captured), "ground": self.ground,
             "background": self.background, "created": self.created, "finished": self.finished,
         }
@@ -193,7 +207,7 @@ class Session:
         self._queue.close()
         job = self._job
         if job is not None:
-            self._finish_job(job, "cancelled", "server shutting down")
+            self._finish_job(job, CaptureState.CANCELLED, "server shutting down")
         if self._thread is not None:
             self._thread.join(timeout)
 
@@ -243,7 +257,7 @@ class Session:
 
     def set_calibration(self, calibration: Calibration | None) -> None:
         """Use ``calibration`` (already validated and saved), or forget it (``None``)."""
-        if self._job is not None and self._job.status in ("capturing", "fitting"):
+        if self._job is not None and self._job.status.running:
             raise SessionBusy(f"session {self.sensor!r}: a calibration capture ({self._job.id}) is running")
         self.tracker.set_calibration(calibration)
         state = self.machine.state
@@ -266,7 +280,7 @@ class Session:
         with self._lock:
             if self._job is not None:
                 raise SessionBusy(f"session {self.sensor!r}: capture {self._job.id} is already "
-                                  f"{self._job.status}")
+                                  f"{self._job.status.value}")
             job = CaptureJob(self.sensor, frames, ground, background, dict(params or {}))
             self.machine.to(SessionState.CALIBRATING)
             self._job = job
@@ -279,8 +293,8 @@ class Session:
     def _feed_job(self, job: CaptureJob, s_points: np.ndarray) -> None:
         job.captured.append(s_points)
         job.last_frame = time.monotonic()
-        if len(job.captured) >= job.frames and job.status == "capturing":
-            job.status = "fitting"
+        if len(job.captured) >= job.frames and job.status == CaptureState.CAPTURING:
+            job.status = CaptureState.FITTING
             threading.Thread(target=self._fit_job, args=(job,), name=f"fit-{self.sensor}", daemon=True).start()
 
     def _fit_job(self, job: CaptureJob) -> None:
@@ -292,16 +306,17 @@ class Session:
             job.no_space = e.errno in (28, 122)  # ENOSPC, EDQUOT
             why = f"[Errno {e.errno}] {e.strerror}" if e.strerror else str(e)
             log.error("session %s: capture %s: the calibration could not be saved: %s", self.sensor, job.id, why)
-            self._finish_job(job, "failed", f"the calibration could not be saved ({why}); it is not in force")
+            self._finish_job(job, CaptureState.FAILED,
+                             f"the calibration could not be saved ({why}); it is not in force")
             return
         except Exception as e:  # noqa: BLE001 - reported in the job, never kills the session
             log.warning("session %s: capture %s failed: %s", self.sensor, job.id, e)
-            self._finish_job(job, "failed", str(e))
+            self._finish_job(job, CaptureState.FAILED, str(e))
             return
         self.tracker.set_calibration(calibration)
-        self._finish_job(job, "done", None)
+        self._finish_job(job, CaptureState.DONE, None)
 
-    def _finish_job(self, job: CaptureJob, status: str, error: str | None) -> None:
+    def _finish_job(self, job: CaptureJob, status: CaptureState, error: str | None) -> None:
         with self._lock:
             if self._job is not job:
                 return
@@ -317,9 +332,9 @@ class Session:
 
     def _check_capture_timeout(self) -> None:
         job = self._job
-        if job is not None and job.status == "capturing" and \
+        if job is not None and job.status == CaptureState.CAPTURING and \
                 time.monotonic() - job.last_frame > self._capture_timeout_s:
-            self._finish_job(job, "failed", f"no frames from sensor {self.sensor!r} for "
+            self._finish_job(job, CaptureState.FAILED, f"no frames from sensor {self.sensor!r} for "
                              f"{self._capture_timeout_s:g} s ({len(job.captured)} of {job.frames} captured)")
 
     def _run(self) -> None:
@@ -340,7 +355,7 @@ class Session:
         start = time.perf_counter()
         self._recent.append(frame.s_points)
         job = self._job
-        if job is not None and job.status == "capturing":
+        if job is not None and job.status == CaptureState.CAPTURING:
             self._feed_job(job, frame.s_points)
         track = self.machine.state in (SessionState.TRACKING, SessionState.LOST)
         out = self.tracker.step(frame.s_points, frame.timestamp, estimate=track)

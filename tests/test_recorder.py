@@ -627,7 +627,7 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
 
 
 def test_the_sensor_profile_travels_in_the_recording(tmp_path):
-    """A calibration made for a sensor profile (issue 16) names it in the recording's metadata and
+    """A calibration made for a sensor profile names it in the recording's metadata and
     in the calibration document the recording carries."""
     from calibration.store import Calibration
 

@@ -55,7 +55,7 @@ def test_history_frames_at_10_20_30_hz(model_and_norm, rate, back):
 
 
 def test_at_20_hz_timestamps_give_the_frame_count_poses(model_and_norm):
-    """Steps without timestamps (counted at 20 Hz, as before issue 16) and with the sensor's 20 Hz
+    """Steps without timestamps (counted at 20 Hz, the old rule) and with the sensor's 20 Hz
     timestamps, exact or jittered by a millisecond, give identical poses."""
     plain = PoseEstimator(*model_and_norm, backend="eager")
     timed = PoseEstimator(*model_and_norm, backend="eager")

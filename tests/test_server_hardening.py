@@ -1,6 +1,6 @@
-"""Issue 17: no door where one client can hurt the others.
+"""No door where one client can hurt the others.
 
-Each test is one of the issue's eight holes, attacked on a real uvicorn on loopback (ephemeral
+Each test is one of eight holes, attacked on a real uvicorn on loopback (ephemeral
 port) the way a hostile or broken client would, below the client libraries where it has to be
 (raw sockets). The estimator is the test double of tests/server_doubles.py; the rest is production
 code. Timeouts are set to a second or so here, so the tests wait for events, not for the defaults.

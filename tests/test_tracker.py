@@ -141,7 +141,7 @@ def test_the_seams_are_typed_protocols():
 
 
 def test_the_frames_timestamp_reaches_an_estimator_that_keeps_history_by_time(calibrated):
-    """The shipped model takes `timestamp=` (its history at fixed times back, issue 16); the tracker
+    """The shipped model takes `timestamp=` (its history at fixed times back); the tracker
     hands it each frame's, in `step` and in `track`; an estimator without the parameter gets none."""
 
     class Timed(FakeEstimator):

@@ -193,7 +193,7 @@ def _server(base: str, sensor: str) -> dict:
 
 
 def check_live_page(page, base: str, sensor: str = "demo") -> dict:
-    """The checks the issue asks for; returns the measurements."""
+    """The viewer's end-to-end checks; returns the measurements."""
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(f"{base}/")
@@ -287,7 +287,7 @@ class DemoProcess:
 @pytest.mark.browser
 @pytest.mark.slow
 def test_viewer_on_movin_demo(browser, tmp_path):
-    """The end-to-end check of issue 6 against a real `movin demo`."""
+    """The viewer's end-to-end check against a real `movin demo`."""
     demo = DemoProcess(tmp_path)
     try:
         demo.wait_streaming()
