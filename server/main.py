@@ -246,6 +246,11 @@ class ServerThread:
     def ws_url(self) -> str:
         return f"ws://127.0.0.1:{self.port}"
 
+    @property
+    def connections(self) -> int:
+        """TCP connections the server holds open now (HTTP and WebSocket together)."""
+        return len(self._server.server_state.connections)
+
     def stop(self, timeout: float = 10.0) -> None:
         self._server.should_exit = True
         self._thread.join(timeout)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from formats.sources import NONE, SourceError, parse_source
+from formats.sources import NONE, SourceError
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +104,7 @@ def make_source(spec: str, sensor: str, *, auto_calibrate: str = "if-needed") ->
     from sensors import open_source
 
     try:
-        parse_source(spec)
-        first = open_source(spec)
+        first = open_source(spec)  # formats.sources.parse_source reads it
     except SourceError as e:
         raise SourceError(f"--source {e}") from None
 

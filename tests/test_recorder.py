@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from server_doubles import wait_until
 
 from formats.recording import (
     POINTS_TOPIC,
@@ -181,8 +182,9 @@ def test_torn_file_reads_up_to_the_last_flush_and_repairs(tmp_path):
     rec = Recorder(path, "demo", flush_interval=0.02)
     for i, f in enumerate(make_frames(40)):
         rec.offer(f)
-        if i % 5 == 4:
-            time.sleep(0.05)  # lets the writer flush: a chunk every five frames
+        if i % 5 == 4:  # the writer flushes what it has: a chunk every five frames
+            flushed = rec.stats.flushes
+            assert wait_until(lambda n=flushed: rec.stats.flushes > n), "the writer did not flush"
     rec.stop()
     assert rec.stats.flushes >= 5
     data = path.read_bytes()
@@ -372,12 +374,12 @@ def calibrate_and_track(base: str, ws: str, sensor: str = "x", *, person: bool =
     sc = scene()
     feeder = Feeder(f"{ws}/ws/lidar/{sensor}", sc.empty)
     feeder.start()
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:  # the session opens (model load) while the first frames wait
+
+    def frames_in() -> int:
         r = httpx.get(f"{base}/api/sensors/{sensor}")
-        if r.status_code == 200 and r.json()["frames_in"] >= 12:
-            break
-        time.sleep(0.1)
+        return r.json()["frames_in"] if r.status_code == 200 else 0
+
+    wait_until(lambda: frames_in() >= 12)  # the session opens (model load) while the first frames wait
     r = httpx.post(f"{base}/api/sensors/{sensor}/calibration/background",
                    json={"frames": 8, "ground": True, "wait": True, "timeout_s": 20}, timeout=30)
     assert r.status_code == 200, (r.text, feeder.error)
@@ -385,10 +387,7 @@ def calibrate_and_track(base: str, ws: str, sensor: str = "x", *, person: bool =
     listener.start()
     if person:
         feeder.frames = sc.people
-        deadline = time.monotonic() + 10
-        while not listener.poses() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert listener.poses(), "no poses after calibration"
+        assert wait_until(listener.poses), "no poses after calibration"
     return feeder, listener
 
 
@@ -443,13 +442,13 @@ def test_recording_api_round_trip(live, tmp_path):
         assert r.json()["active"] is True
         assert httpx.post(f"{live.url}/api/sensors/x/recordings").status_code == 409
         assert httpx.post(f"{live.url}/api/sensors/nobody/recordings").status_code == 404
-        time.sleep(1.6)
+        assert wait_until(lambda: sum(p["seq"] > seq0 for p in listener.poses()) >= 30), "poses stopped"
+        assert wait_until(lambda: httpx.get(f"{live.url}/api/recordings").json()[0]["frames"] > 0)
         listed = httpx.get(f"{live.url}/api/recordings").json()
-        assert listed[0]["id"] == rid and listed[0]["active"] and listed[0]["frames"] > 0
+        assert listed[0]["id"] == rid and listed[0]["active"]
         r = httpx.post(f"{live.url}/api/sensors/x/recordings/stop")
         assert r.status_code == 200, r.text
         info = r.json()
-        time.sleep(0.2)
     finally:
         feeder.stop_event.set()
         listener.stop_event.set()
@@ -536,8 +535,10 @@ def test_sigkill_server_mid_recording(tmp_path):
         port = int(proc.stdout.readline())
         base, ws = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}"
         feeder, listener = calibrate_and_track(base, ws)
+        seq0 = listener.poses()[-1]["seq"]
         rid = httpx.post(f"{base}/api/sensors/x/recordings").json()["id"]
-        time.sleep(2.7)
+        # 2.5 s of recording streamed (a flush every 0.5 s), then the kill
+        assert wait_until(lambda: sum(p["seq"] > seq0 for p in listener.poses()) >= 50, 30), "poses stopped"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(5)
         feeder.stop_event.set()
@@ -594,11 +595,10 @@ def test_replay_through_the_offline_pipeline_reproduces_live_poses(tmp_path):
         feeder, listener = calibrate_and_track(srv.url, srv.ws_url, person=False)
         # the take starts in the empty room, so live and offline both meet the person fresh
         rid = httpx.post(f"{srv.url}/api/sensors/x/recordings").json()["id"]
-        time.sleep(0.5)
+        sent = feeder.sent
+        assert wait_until(lambda: feeder.sent >= sent + 10)  # half a second of the empty room in the take
         feeder.frames = scene().people
-        deadline = time.monotonic() + 20
-        while len(listener.poses()) < 40 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        wait_until(lambda: len(listener.poses()) >= 40, 20)
         info = httpx.post(f"{srv.url}/api/sensors/x/recordings/stop").json()
         feeder.stop_event.set()
         listener.stop_event.set()

@@ -22,7 +22,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from server_doubles import fake_factory
+from server_doubles import fake_factory, wait_until
 from websockets.sync.client import connect
 
 from formats.sources import SourceError
@@ -86,9 +86,7 @@ def test_sender_streams_a_session_to_the_ingest_and_the_sensor_goes_stale(tmp_pa
         assert info["frames_in"] == 30 and info["frames_rejected"] == 0
         assert info["stale"] is False
         monkeypatch.setattr("server.session.STALE_AFTER_S", 0.2)
-        deadline = time.monotonic() + 10
-        while not httpx.get(srv.url + "/api/sensors").json()[0]["stale"] and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: httpx.get(srv.url + "/api/sensors").json()[0]["stale"])
         assert httpx.get(srv.url + "/api/sensors").json()[0]["stale"] is True
     assert sender.stats.sent == 30 and sender.stats.points == sum(50 + k for k in range(30))
     assert re.search(r"send: done: 64 points/frame, 0 dropped \(sent 30, reconnects 0", lines[-1]), lines
@@ -111,9 +109,7 @@ class LiveFake:
         from sensors import SensorFrame
 
         for k in range(self.n):
-            deadline = time.monotonic() + 10
-            while self.sender.stats.sent < k and time.monotonic() < deadline:
-                time.sleep(0.002)
+            wait_until(lambda k=k: self.sender.stats.sent >= k, step=0.002)
             yield SensorFrame(np.full((k + 1, 3), k, np.float32), 1.7e9 + 0.05 * k)
 
     def close(self) -> None:
@@ -140,9 +136,7 @@ def test_a_live_source_goes_out_as_movl_frames_with_the_devices_timestamps():
                         print_fn=lambda line: None)
         source.sender = sender
         assert sender.run() == 0
-        deadline = time.monotonic() + 10
-        while len(received) < 6 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(received) >= 6)
         server.shutdown()
     assert requests == [("/ws/lidar/front", "Bearer t0k")]
     assert [f.timestamp for f in received] == [1.7e9 + 0.05 * k for k in range(6)]
@@ -181,9 +175,7 @@ def test_send_replays_a_recording(tmp_path, capsys):
     server, port, received = _collecting_server()
     with server:
         assert cmd_send([f"replay:{tmp_path / 'r.mcap'}", "--to", f"ws://127.0.0.1:{port}", "--sensor", "x"]) == 0
-        deadline = time.monotonic() + 10
-        while len(received) < len(clouds) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(received) >= len(clouds))
         server.shutdown()
     assert [len(f.points) for f in received] == [len(c) for c in clouds]
     assert all(np.array_equal(f.points, c) for f, c in zip(received, clouds))
@@ -403,8 +395,7 @@ def test_accept_then_close_backs_off_instead_of_reconnecting_at_once(tmp_path):
         sender.backoff = Backoff(0.01, 0.08, 0.25, rand=lambda: 0.5)
 
         def stop_after_six():
-            while server.connections < 6 and not sender._stop.is_set():
-                time.sleep(0.005)
+            wait_until(lambda: server.connections >= 6 or sender._stop.is_set(), 60, step=0.005)
             sender._stop.set()
 
         threading.Thread(target=stop_after_six, daemon=True).start()
@@ -446,9 +437,7 @@ def test_a_message_too_big_from_the_server_is_named(tmp_path):
 
 
 def wait_for_lines(lines: list[str], text: str, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not any(text in line for line in lines) and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: any(text in line for line in lines), timeout)
 
 
 def test_only_a_connection_that_stayed_up_and_carried_frames_resets_the_backoff(tmp_path, monkeypatch):

@@ -76,10 +76,9 @@ def calibrate(srv, sensor, ws, sc, token=None):
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     ws.send(_frame(sc.empty[0]))
     assert wait_until(lambda: sensor_info(srv, sensor) is not None)  # the session exists: no start-up burst
-    for f in sc.empty[1:5]:
+    for k, f in enumerate(sc.empty[1:5], start=2):  # one at a time: none is dropped as a burst
         ws.send(_frame(f))
-        time.sleep(0.03)
-    assert wait_until(lambda: (sensor_info(srv, sensor) or {}).get("frames_processed", 0) >= 5)
+        assert wait_until(lambda k=k: (sensor_info(srv, sensor) or {}).get("frames_processed", 0) >= k)
     r = httpx.post(f"{srv.url}/api/sensors/{sensor}/calibration/ground", json={"frames": 5}, headers=headers)
     assert r.status_code == 200, r.text
     feeder = Feeder(ws, sc.empty, hz=40)
@@ -172,7 +171,8 @@ class RateWatch:
         self.dropped0 = sensor_info(self.srv, "good")["frames_dropped"]
 
     def check(self):
-        time.sleep(0.3)  # let the last frames through
+        sent = self.feeder.sent - self.sent0
+        wait_until(lambda: self.counter.since(self.t0) >= 0.8 * sent, 2)  # the last frames through
         elapsed = time.monotonic() - self.t0
         sent = self.feeder.sent - self.sent0
         got = self.counter.since(self.t0)
@@ -203,7 +203,7 @@ def test_good_keeps_its_rate_while_others_misbehave(live, sc):
         with connect(f"{srv.ws_url}/ws/lidar/flood2") as ws:
             for _ in range(60):
                 ws.send(_frame(sc.empty[0][:50]))
-            time.sleep(2.0)
+            assert wait_until(lambda: watch.feeder.sent >= watch.sent0 + 40, 10)  # 2 s of 'good' meanwhile
         watch.check()
     finally:
         sock.close()
@@ -360,7 +360,8 @@ def test_a_pose_client_that_never_reads(live):
     watch = Unharmed(live)
     sock = _never_reading_pose_client(srv)
     try:
-        time.sleep(2.0)  # ...and never reads
+        poses = len(watch.counter.messages)  # ...and never reads, while 'good' streams 40 poses
+        assert wait_until(lambda: len(watch.counter.messages) >= poses + 40, 20)
         clients = sensor_info(srv, "good")["clients"]
         assert clients.get("pose", 0) >= 2  # it is connected, the fixture's client too
         watch.check()

@@ -122,9 +122,9 @@ def test_a_failed_write_marks_the_recording_failed_and_keeps_what_was_flushed(tm
     path = tmp_path / "r.mcap"
     rec = Recorder(path, "demo", flush_interval=0.01, on_failure=failures.append,
                    open_file=lambda p: FullDisk(p, 60_000))
-    for f in make_frames(40):
+    for k, f in enumerate(make_frames(40)):  # one at a time, so that flushes come between them
         rec.offer(f)
-        time.sleep(0.005)
+        wait_until(lambda k=k: rec.stats.frames > k or rec.state == RecordingState.FAILED)
     assert wait_until(lambda: rec.state == RecordingState.FAILED)
     rec.stop()
     assert failures == [rec] and isinstance(rec.error, OSError) and rec.error.errno == errno.ENOSPC

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from server_doubles import fake_factory, scene
+from server_doubles import fake_factory, scene, wait_until
 
 from server.app import create_app
 from server.main import ServerThread
@@ -37,9 +37,9 @@ def test_rest_fuzz_finds_no_server_error(tmp_path):
     with ServerThread(app) as srv:
         server = app.state.movin
         session = server.open_session("x")
-        for f in sc.empty[:10]:
+        for k, f in enumerate(sc.empty[:10], start=1):  # one at a time: none dropped as a burst
             session.submit(time.time(), f)
-            time.sleep(0.01)
+            assert wait_until(lambda k=k: session.frames_processed >= k)
         session.set_calibration(server.calibrator.fit("x", sc.empty[:5], ground=True, background=True))
         env = dict(os.environ, SCHEMATHESIS_HOOKS="server_fuzz_hooks", MOVIN_FUZZ_SENSOR="x",
                    PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))

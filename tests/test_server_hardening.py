@@ -281,16 +281,17 @@ def test_over_the_connection_cap_a_new_client_is_refused_and_sensors_go_on(tmp_p
         sensor.send(_frame(sc.empty[0]))
         assert wait_until(lambda: (sensor_info(srv, "keep") or {}).get("frames_processed") == 1)
         idle = [_raw(srv) for _ in range(3)]  # with the sensor: 4 open
-        time.sleep(0.3)
+        assert wait_until(lambda: srv.connections == 4)
         refused = _raw(srv)
         data, _ = _read_until_closed(refused, 5)
         assert _status(data) == 503 and b"too many connections (max 4)" in data
         with pytest.raises(InvalidStatus) as info:
             connect(f"{srv.ws_url}/ws/pose/keep", open_timeout=5)
         assert info.value.response.status_code == 503
-        for i in range(5):  # the sensor already connected streams on
+        session = srv.app.state.movin.session("keep")  # read in process: the cap refuses a REST call now
+        for i in range(5):  # the sensor already connected streams on, a frame at a time
             sensor.send(_frame(sc.empty[i % len(sc.empty)]))
-            time.sleep(0.05)
+            assert wait_until(lambda i=i: session.frames_processed == i + 2)
         for sock in idle + [refused]:
             sock.close()
         assert wait_until(lambda: _try_health(srv))  # room again

@@ -7,11 +7,10 @@ that finds the person (or not), blocks or fails on command.
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
-from server_doubles import FakeEstimator
+from server_doubles import FakeEstimator, wait_until
 
 from calibration.segment import Segmentation
 from server.hub import Hub
@@ -108,12 +107,7 @@ def _session(scene=None, calibrator=None, lost_after=3, **kw) -> tuple[Session, 
 
 
 def _wait(predicate, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
+    return wait_until(predicate, timeout, step=0.005)
 
 
 def _pts(n=5):

@@ -22,7 +22,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from server_doubles import FakeEstimator  # noqa: E402
+from server_doubles import FakeEstimator, wait_until  # noqa: E402
 
 from formats.protocol import (  # noqa: E402
     MSG_POSE,
@@ -134,9 +134,7 @@ def _feed(stream: DisplayStream, results: list[FrameResult], sink: Collect, tail
     """Each frame once the thread took the one before (no frame replaced in the inbox)."""
     for r in results:
         stream.offer(r)
-        deadline = time.monotonic() + 10
-        while stream._inbox is not None and time.monotonic() < deadline:
-            time.sleep(0.001)
+        wait_until(lambda: stream._inbox is None, step=0.001)
     deadline = time.monotonic() + 10
     with sink.cond:
         while len(sink.items) < tail_steps and time.monotonic() < deadline:
@@ -179,9 +177,7 @@ def test_display_streams_start_on_demand_and_stop_with_the_last_subscriber():
     key = streams.subscribe("s", sink)
     assert streams.stream("s") is not None and hub.subscribers("s") == 1
     hub.publish(_result(0, 5.0, est))
-    deadline = time.monotonic() + 5
-    while not sink.items and time.monotonic() < deadline:
-        time.sleep(0.005)
+    wait_until(lambda: sink.items, 5)
     assert sink.items and sink.items[0].step.time == 5.0 and sink.items[0].sensor == "s"
     streams.unsubscribe(key)
     assert streams.stream("s") is None and hub.subscribers() == 0
@@ -323,14 +319,10 @@ def test_vmc_at_60_follows_the_display_rate_stream():
         for k in range(3):
             hub.publish(_result(k, 20.0 + k / 20, est))
             stream = stream or streams.stream("s")
-            deadline = time.monotonic() + 5
-            while stream is not None and stream._inbox is not None and time.monotonic() < deadline:
-                time.sleep(0.001)
+            wait_until(lambda s=stream: s is None or s._inbox is None, 5, step=0.001)
         data, _ = receiver.recvfrom(2048)
         assert data.startswith(b"#bundle")
-        deadline = time.monotonic() + 5
-        while len(offered) < 9 and time.monotonic() < deadline:  # frames 0-2's steps and the forecast after
-            time.sleep(0.01)
+        wait_until(lambda: len(offered) >= 9, 5)  # frames 0-2's steps and the forecast after
     finally:
         sender.close()
         streams.close()
