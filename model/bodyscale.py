@@ -1,8 +1,7 @@
 """Body scale from the observed cloud: the network's skeleton and pelvis height sized to the person.
 
 Out of its training bodies the network keeps the actors' proportions: for a tall performer it
-streams a short skeleton with the pelvis too low, for a small one the reverse (validation, random
-bodies of 1.41-2.0 m: the pelvis height off by up to 20 cm, the bones by 12-13 %). The points
+streams a short skeleton with the pelvis too low, for a small one the reverse. The points
 say how tall the person is, so each frame compares the top of the person's cloud (the 98th
 percentile of the valid points' heights above the floor) with the top of the predicted body (the
 higher of the head joint + `HEAD_TOP` and the hands + `HAND_TOP`, in the same pose, so a bow or
@@ -10,13 +9,8 @@ raised arms count on both sides). The scale is the running median of that ratio 
 (`window` frames; divided by `top_ratio`, the ratio measured on the actors' own bodies, where the
 true scale is 1), clamped to `limits`. The pose is scaled about the floor under the pelvis: bone
 offsets and the pelvis height times s, rotations and contacts untouched, so the feet stay on the
-floor and the avatar's proportions follow the person.
-
-Chosen on validation sides only (8 clips each, shipped weights, 200 frames): random bodies, style
-validation MJPE 11.95 -> 10.86 cm, pelvis 10.10 -> 7.89 cm, bones 11.9 -> 8.7 %; clip
-validation 13.06 -> 11.92 cm, pelvis 13.53 -> 8.23 cm; on the actors' own bodies it costs a
-little (8.07 -> 8.26 cm, pelvis 3.73 -> 4.46 cm), since there the network's size is already right
-and the cloud's top is a noisy ruler.
+floor and the avatar's proportions follow the person. It was chosen on validation sides only;
+what it gains on other bodies and costs on the actors' own: docs/results/choices.md.
 
 See `model.kinematics` for frames and units (world y up, floor at y = 0).
 """
@@ -81,7 +75,7 @@ class BodyScale:
         valid = np.asarray(valid, dtype=bool)
         heights = np.asarray(sampled)[valid, 1]
         if len(heights) >= self.min_points:
-            top = float(percentile_98(heights))
+            top = percentile_98(heights)
             pos = pose.positions
             pred_top = max(float(pos[self.head, 1]) + HEAD_TOP, float(pos[self.hands[0], 1]) + HAND_TOP,
                            float(pos[self.hands[1], 1]) + HAND_TOP)
@@ -101,23 +95,22 @@ class BodyScale:
         return scale_pose(pose, s)
 
 
-def percentile_98(a: np.ndarray) -> np.floating:
-    """``np.percentile(a, 98)`` of a 1-D float array, the same bits: one partition, numpy's own
-    linear interpolation in the array's dtype, without its general-purpose set-up (most of the
-    time on a few hundred heights). NaN if `a` has one, as numpy gives."""
-    if a.dtype.kind != "f" or a.ndim != 1 or len(a) == 0:
-        return np.percentile(a, 98)
+def percentile_98(a: np.ndarray) -> float:
+    """``np.percentile(a, 98)`` (linear interpolation) of a 1-D array: one partition, without
+    numpy's general-purpose set-up, which is most of the time on a few hundred heights. NaN if
+    `a` holds one."""
+    a = np.asarray(a)
     n = len(a)
+    if a.ndim != 1 or n == 0:
+        raise ValueError(f"percentile_98: need a non-empty 1-D array, got shape {a.shape}")
     virtual = (n - 1) * 0.98
     lo = math.floor(virtual)
     hi = min(lo + 1, n - 1)
     part = np.partition(a, (lo, hi, n - 1))  # the last: where a NaN sorts
     if np.isnan(part[-1]):
-        return part[-1]
-    below, above = part[lo], part[hi]
-    t = virtual - lo
-    diff = above - below
-    return above - diff * (1 - t) if t >= 0.5 else below + diff * t
+        return math.nan
+    below, above = float(part[lo]), float(part[hi])
+    return below + (above - below) * (virtual - lo)
 
 
 class RunningMedian:

@@ -22,14 +22,15 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from server_doubles import fake_factory
+from server_doubles import fake_factory, wait_until
 from websockets.sync.client import connect
 
-from sensors.send import DropOldest, Sender, ingest_url
+from formats.sources import SourceError
+from sensors.send import Sender, ingest_url
 from server.app import create_app
 from server.main import ServerThread
 from server.settings import Settings
-from server.sources import SourceError, make_source
+from server.sources import make_source
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIP = ROOT / "sim" / "assets" / "dataset-1_walk_normal_001.bvh"
@@ -85,9 +86,7 @@ def test_sender_streams_a_session_to_the_ingest_and_the_sensor_goes_stale(tmp_pa
         assert info["frames_in"] == 30 and info["frames_rejected"] == 0
         assert info["stale"] is False
         monkeypatch.setattr("server.session.STALE_AFTER_S", 0.2)
-        deadline = time.monotonic() + 10
-        while not httpx.get(srv.url + "/api/sensors").json()[0]["stale"] and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: httpx.get(srv.url + "/api/sensors").json()[0]["stale"])
         assert httpx.get(srv.url + "/api/sensors").json()[0]["stale"] is True
     assert sender.stats.sent == 30 and sender.stats.points == sum(50 + k for k in range(30))
     assert re.search(r"send: done: 64 points/frame, 0 dropped \(sent 30, reconnects 0", lines[-1]), lines
@@ -110,9 +109,7 @@ class LiveFake:
         from sensors import SensorFrame
 
         for k in range(self.n):
-            deadline = time.monotonic() + 10
-            while self.sender.stats.sent < k and time.monotonic() < deadline:
-                time.sleep(0.002)
+            wait_until(lambda k=k: self.sender.stats.sent >= k, step=0.002)
             yield SensorFrame(np.full((k + 1, 3), k, np.float32), 1.7e9 + 0.05 * k)
 
     def close(self) -> None:
@@ -122,7 +119,7 @@ class LiveFake:
 def test_a_live_source_goes_out_as_movl_frames_with_the_devices_timestamps():
     from websockets.sync.server import serve
 
-    from server.protocol import decode_lidar_frame
+    from formats.protocol import decode_lidar_frame
 
     received, requests = [], []
 
@@ -139,9 +136,7 @@ def test_a_live_source_goes_out_as_movl_frames_with_the_devices_timestamps():
                         print_fn=lambda line: None)
         source.sender = sender
         assert sender.run() == 0
-        deadline = time.monotonic() + 10
-        while len(received) < 6 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(received) >= 6)
         server.shutdown()
     assert requests == [("/ws/lidar/front", "Bearer t0k")]
     assert [f.timestamp for f in received] == [1.7e9 + 0.05 * k for k in range(6)]
@@ -153,7 +148,7 @@ def _collecting_server():
     """A bare WebSocket server that decodes every MOVL frame it gets: (server, port, frames)."""
     from websockets.sync.server import serve
 
-    from server.protocol import decode_lidar_frame
+    from formats.protocol import decode_lidar_frame
 
     received = []
 
@@ -167,9 +162,9 @@ def _collecting_server():
 
 
 def test_send_replays_a_recording(tmp_path, capsys):
+    from formats.recording import Recorder
     from sensors.send import cmd_send
     from server.hub import FrameResult
-    from server.recorder import Recorder
 
     rng = np.random.default_rng(3)
     clouds = [rng.uniform(-2, 2, size=(20 + k, 3)).astype(np.float32) for k in range(8)]
@@ -180,9 +175,7 @@ def test_send_replays_a_recording(tmp_path, capsys):
     server, port, received = _collecting_server()
     with server:
         assert cmd_send([f"replay:{tmp_path / 'r.mcap'}", "--to", f"ws://127.0.0.1:{port}", "--sensor", "x"]) == 0
-        deadline = time.monotonic() + 10
-        while len(received) < len(clouds) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: len(received) >= len(clouds))
         server.shutdown()
     assert [len(f.points) for f in received] == [len(c) for c in clouds]
     assert all(np.array_equal(f.points, c) for f, c in zip(received, clouds))
@@ -190,15 +183,11 @@ def test_send_replays_a_recording(tmp_path, capsys):
     assert cmd_send([f"replay:{tmp_path / 'absent.mcap'}", "--to", f"ws://127.0.0.1:{port}", "--sensor", "x"]) == 2
 
 
-def test_ingest_url_and_the_drop_oldest_queue():
+def test_ingest_url():
     assert ingest_url("ws://host:8000", "a b") == "ws://host:8000/ws/lidar/a%20b"
     assert ingest_url("http://host:8000/", "s") == "ws://host:8000/ws/lidar/s"
     with pytest.raises(ValueError, match="--to must be ws://HOST:PORT"):
         ingest_url("host:8000", "s")
-    q = DropOldest(2)
-    for k in range(5):
-        q.put(k)
-    assert (q.get(0), q.get(0), q.get(0), q.dropped) == (3, 4, None, 3)
 
 
 def test_serve_source_takes_sensor_sources(tmp_path):
@@ -269,12 +258,12 @@ def _serve(data: Path, port: int = 0, env: dict | None = None) -> tuple[Proc, in
 
 def _store_calibration(data: Path) -> None:
     """The calibration a user makes once (movin calibrate, or the viewer's buttons), for the sim's room."""
-    from calibration.store import calibrate_empty_room
+    from calibration.policy import calibrate
     from sensors.virtual import VirtualSource
 
     empty = [f.points for f in itertools.islice(VirtualSource(CLIP, loop=False).frames(), 20)]
     (data / "calibrations").mkdir(parents=True)
-    calibrate_empty_room(empty).save(data / "calibrations" / f"{SENSOR}.json")
+    calibrate(empty).save(data / "calibrations" / f"{SENSOR}.json")
 
 
 def _poses(port: int, n: int, timeout: float = 60.0) -> list[dict]:
@@ -406,8 +395,7 @@ def test_accept_then_close_backs_off_instead_of_reconnecting_at_once(tmp_path):
         sender.backoff = Backoff(0.01, 0.08, 0.25, rand=lambda: 0.5)
 
         def stop_after_six():
-            while server.connections < 6 and not sender._stop.is_set():
-                time.sleep(0.005)
+            wait_until(lambda: server.connections >= 6 or sender._stop.is_set(), 60, step=0.005)
             sender._stop.set()
 
         threading.Thread(target=stop_after_six, daemon=True).start()
@@ -449,9 +437,7 @@ def test_a_message_too_big_from_the_server_is_named(tmp_path):
 
 
 def wait_for_lines(lines: list[str], text: str, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not any(text in line for line in lines) and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: any(text in line for line in lines), timeout)
 
 
 def test_only_a_connection_that_stayed_up_and_carried_frames_resets_the_backoff(tmp_path, monkeypatch):

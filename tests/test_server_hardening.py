@@ -1,6 +1,6 @@
-"""Issue 17: no door where one client can hurt the others.
+"""No door where one client can hurt the others.
 
-Each test is one of the issue's eight holes, attacked on a real uvicorn on loopback (ephemeral
+Each test is one of eight holes, attacked on a real uvicorn on loopback (ephemeral
 port) the way a hostile or broken client would, below the client libraries where it has to be
 (raw sockets). The estimator is the test double of tests/server_doubles.py; the rest is production
 code. Timeouts are set to a second or so here, so the tests wait for events, not for the defaults.
@@ -27,10 +27,10 @@ from websockets.sync.client import connect
 
 from calibration.errors import CalibrationError
 from calibration.store import Calibration
+from formats.protocol import DEFAULT_MAX_POINTS, ProtocolError, decode_lidar_json, encode_lidar_frame
 from server.app import create_app
 from server.ingest import TokenBucket
 from server.main import ServerThread
-from server.protocol import DEFAULT_MAX_POINTS, ProtocolError, decode_lidar_json, encode_lidar_frame
 from server.settings import Settings
 
 pytestmark = pytest.mark.timeout(60)
@@ -281,16 +281,17 @@ def test_over_the_connection_cap_a_new_client_is_refused_and_sensors_go_on(tmp_p
         sensor.send(_frame(sc.empty[0]))
         assert wait_until(lambda: (sensor_info(srv, "keep") or {}).get("frames_processed") == 1)
         idle = [_raw(srv) for _ in range(3)]  # with the sensor: 4 open
-        time.sleep(0.3)
+        assert wait_until(lambda: srv.connections == 4)
         refused = _raw(srv)
         data, _ = _read_until_closed(refused, 5)
         assert _status(data) == 503 and b"too many connections (max 4)" in data
         with pytest.raises(InvalidStatus) as info:
             connect(f"{srv.ws_url}/ws/pose/keep", open_timeout=5)
         assert info.value.response.status_code == 503
-        for i in range(5):  # the sensor already connected streams on
+        session = srv.app.state.movin.session("keep")  # read in process: the cap refuses a REST call now
+        for i in range(5):  # the sensor already connected streams on, a frame at a time
             sensor.send(_frame(sc.empty[i % len(sc.empty)]))
-            time.sleep(0.05)
+            assert wait_until(lambda i=i: session.frames_processed == i + 2)
         for sock in idle + [refused]:
             sock.close()
         assert wait_until(lambda: _try_health(srv))  # room again
