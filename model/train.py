@@ -666,7 +666,11 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             save_checkpoint(out / "best.pt", weights, norm,
                             {"training": {"step": step, "live": scores, "train_config": dataclasses.asdict(tcfg)}})
 
-    while step < tcfg.steps:
+    # supervised frames before this run (the rollout length may change between a campaign's runs)
+    frames0 = next((h["frames_seen"] for h in reversed(history) if "frames_seen" in h),
+                   start * tcfg.batch * tcfg.rollout)
+    validated_at = max((h["step"] for h in history if "live_score" in h), default=-1)
+    while step < tcfg.steps and not (tcfg.stop_at and step >= tcfg.stop_at):
         ramp = min(1.0, step / max(1, tcfg.sampling_ramp * tcfg.steps))
         p_own = tcfg.sampling_max * ramp
         model.train()
@@ -690,7 +694,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             rate = (step - start) / max(elapsed, 1e-9)
             entry["samples_per_s"] = rate * tcfg.batch * tcfg.rollout
             entry["wall_seconds"] = wall0 + elapsed
-            entry["frames_seen"] = step * tcfg.batch * tcfg.rollout
+            entry["frames_seen"] = frames0 + (step - start) * tcfg.batch * tcfg.rollout
             if val_batches is not None and (step % tcfg.ckpt_every == 0 or step == tcfg.steps):
                 model.eval()
                 with torch.no_grad():
@@ -702,6 +706,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
                 entry["val_fk"] = float(np.mean([v[1]["fk"] for v in vals]))
             if validator is not None and (step % val_every == 0 or step == tcfg.steps):
                 live_validation(entry)
+                validated_at = step
             history.append(entry)
             with log_path.open("a") as fh:
                 fh.write(json.dumps(entry) + "\n")
@@ -729,6 +734,15 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
         if STOP.is_set():
             print(f"train: stopping at step {step}: asked to stop")
             break
+    if validator is not None and validated_at != step:  # each run's last weights are on the curve
+        print(f"train: live validation at step {step} before stopping (again to abort)", flush=True)
+        entry = {"step": step, "wall_seconds": wall0 + time.time() - t_start,
+                 "frames_seen": frames0 + (step - start) * tcfg.batch * tcfg.rollout}
+        live_validation(entry)
+        history.append(entry)
+        with log_path.open("a") as fh:
+            fh.write(json.dumps(entry) + "\n")
+        print(f"step {step}/{tcfg.steps} live MJPE {entry['live_score']:.2f} cm", flush=True)
     checkpoint()
     print(f"train: wrote {ckpt_path} after {(wall0 + time.time() - t_start) / 60:.1f} min")
     return ckpt_path

@@ -224,7 +224,7 @@ def test_bf16_step_loss_is_within_tolerance_of_fp32(tiny_run):
         loss.backward()
         grads.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
         losses.append(float(loss.detach()))
-        assert loss.dtype == torch.float32 and set(logs) == {"local", "global", "fk", "kl", "contact", "root"}
+        assert loss.dtype == torch.float32 and set(logs) == {"local", "global", "fk", "kl", "contact", "root", "fk_world"}
     assert losses[1] == pytest.approx(losses[0], rel=0.02)
     cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
     assert cos > 0.95
