@@ -46,6 +46,15 @@ from calibration.thinning import in_wedge, stride, wedge_normals
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
 
+# Two people's tops in one cluster (Segmenter._split_by_heads): slices of HEAD_BIN along its main
+# axis, two peaks HEAD_APART apart and above HEAD_MIN, with the skyline HEAD_DIP lower between them.
+HEAD_BIN = 0.05  # m
+HEAD_APART = 0.3  # m
+HEAD_MIN = 1.0  # m above the floor
+HEAD_DIP = 0.15  # m
+FEET_GAP = 0.4  # m above the floor: below this, between two people, there is no one's leg
+CLAIM_PAD = 0.1  # m: a prior claims the clusters whose box, grown by this, holds its prediction
+
 # A frame this many times max_returns or larger is taken to come in ray order (see _in_wedge); a
 # smaller one (a Mid-360's 20,000 returns, in firing order) has every return tested for the wedge.
 ORDERED_ABOVE = 4
@@ -172,8 +181,103 @@ class Segmentation:
         return self.world_points[rows]
 
 
+@dataclass(frozen=True, eq=False)  # holds arrays
+class Prior:
+    """What the tracker expects of one person it follows, for this frame: ``centroid`` (2,) the
+    predicted world x, z, ``top`` their height (m, the highest return; 0: unknown), ``unseen``
+    the frames since they were last found (the gate grows with it), ``s_wedge`` (K, 3) the
+    sensor-frame normals of the wedge of directions that held them (a thinned frame's returns
+    around them; None: none) and ``wedge_budget`` the returns that wedge may add."""
+
+    centroid: np.ndarray
+    top: float = 0.0
+    unseen: int = 0
+    s_wedge: np.ndarray | None = None
+    wedge_budget: int = 0
+
+
+@dataclass(frozen=True, eq=False)  # holds arrays
+class PersonCluster:
+    """One candidate person of a frame: ``rows`` (P,) rows of ``PeopleSegmentation.world_points``,
+    ``g_points`` (P, 3) their world points, ``centroid`` (3,), ``lo`` / ``hi`` (3,) the box,
+    ``prior`` the index of the prior that claimed (or split) it (-1: none), and for the next
+    frame of a thinned sensor ``s_wedge`` (K, 3) / ``wedge_budget`` (see ``Prior``)."""
+
+    rows: np.ndarray
+    g_points: np.ndarray
+    centroid: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    prior: int = -1
+    s_wedge: np.ndarray | None = None
+    wedge_budget: int = 0
+    sampled: np.ndarray | None = None  # (n_points, 3) when the sample is given (a one-person Segmentation)
+    valid: np.ndarray | None = None  # (n_points,)
+
+    @property
+    def top(self) -> float:
+        return float(self.hi[1])
+
+
+@dataclass(frozen=True, eq=False)  # holds arrays
+class PeopleSegmentation:
+    """One frame's candidate people (``Segmenter.segment``): ``world_points`` (M, 3) the returns
+    examined in the world (M = N unless thinned, see ``Segmentation``), ``examined`` (M,) their
+    frame indices or None, ``people`` every person-sized cluster, ``n_returns`` N, and why there
+    are none (``reason``)."""
+
+    world_points: np.ndarray
+    people: tuple[PersonCluster, ...]
+    n_returns: int
+    reason: str
+    n_invalid: int = 0
+    n_candidates: int = 0
+    examined: np.ndarray | None = None
+
+    @property
+    def found(self) -> bool:
+        return bool(self.people)
+
+    def foreground(self, which: list[int] | None = None) -> np.ndarray:
+        """(N,) bool: the returns of the people ``which`` (indices into ``people``; None: all)."""
+        mask = np.zeros(self.n_returns, dtype=bool)
+        for k in range(len(self.people)) if which is None else which:
+            rows = self.people[k].rows
+            mask[rows if self.examined is None else self.examined[rows]] = True
+        return mask
+
+    @classmethod
+    def of(cls, seg: Segmentation) -> PeopleSegmentation:
+        """A one-person ``Segmentation`` as candidates (its sample kept): zero or one person."""
+        people: tuple[PersonCluster, ...] = ()
+        if seg.found:
+            g = np.asarray(seg.sampled)[np.asarray(seg.valid, dtype=bool)]
+            centroid = seg.centroid if seg.centroid is not None else (g.mean(axis=0) if len(g) else np.zeros(3))
+            lo, hi = (g.min(axis=0), g.max(axis=0)) if len(g) else (np.zeros(3), np.zeros(3))
+            people = (PersonCluster(np.zeros(0, np.int64), g, np.asarray(centroid, dtype=np.float64), lo, hi,
+                                    sampled=seg.sampled, valid=seg.valid),)
+        return cls(seg.world_points, people, len(seg.foreground), seg.reason, seg.n_invalid, seg.n_candidates,
+                   seg.examined)
+
+
+def sample_points(g_points: np.ndarray, n_points: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The network's fixed input from one person's world points (P, 3): (sampled (n_points, 3),
+    valid (n_points,)); a random subset (``rng``) above ``n_points``, zero padding below."""
+    sampled = np.zeros((n_points, 3), dtype=np.float32)
+    valid = np.zeros(n_points, dtype=bool)
+    if len(g_points) > n_points:
+        sampled[:] = g_points[rng.choice(len(g_points), n_points, replace=False)]
+        valid[:] = True
+    else:
+        sampled[: len(g_points)] = g_points
+        valid[: len(g_points)] = True
+    return sampled, valid
+
+
 class Segmenter:
-    """Stateful per-sensor segmentation (it remembers where the person was)."""
+    """Per-sensor segmentation. ``segment`` is a pure step (a frame and the tracker's priors in,
+    every candidate person out); ``apply`` is the calibration tools' one-person view of it, which
+    follows the person it returned last (the live tracker does not use it)."""
 
     def __init__(self, calibration, config: SegmentConfig | None = None):
         if config is None:
@@ -188,29 +292,41 @@ class Segmenter:
         self.reset()
 
     def reset(self) -> None:
+        """Forget whom ``apply`` follows, and restart its sampling."""
         self._rng = np.random.default_rng(self.config.seed)
-        self._last_centroid: np.ndarray | None = None  # (2,) world x, z
-        self._s_wedge: np.ndarray | None = None  # (K, 3) sensor-frame normals of the wedge around the person
+        self._follow: Prior | None = None
         self._frames_since_seen = 0
-        self._wedge_budget = self.config.roi_returns  # returns the wedge may add (``_next_wedge_budget``)
-        self._wedge_rows = (0, 0)  # (first row, count) of the wedge's returns in this frame's examined ones
 
-    # ---------------------------------------------------------------------------------------
+    # --- the one-person view ----------------------------------------------------------------------
 
-    def _empty(self, n: int, world_points, reason: str, n_invalid: int = 0, n_candidates: int = 0,
-               examined: np.ndarray | None = None):
-        self._frames_since_seen += 1
-        return Segmentation(
-            world_points=world_points,
-            foreground=np.zeros(n, dtype=bool),
-            sampled=np.zeros((self.config.n_points, 3), dtype=np.float32),
-            valid=np.zeros(self.config.n_points, dtype=bool),
-            found=False,
-            reason=reason,
-            n_invalid=n_invalid,
-            n_candidates=n_candidates,
-            examined=examined,
-        )
+    def apply(self, s_points) -> Segmentation:
+        """Segment one frame of returns ``s_points`` (N, 3) in the sensor frame: the person
+        followed (the one found last within ``lost_after`` frames), else the largest."""
+        c = self.config
+        priors = ()
+        if self._follow is not None and self._frames_since_seen < c.lost_after:
+            priors = (dataclasses.replace(self._follow, unseen=self._frames_since_seen),)
+        people = self.segment(s_points, priors)
+        if not people.people:
+            self._frames_since_seen += 1
+            return Segmentation(people.world_points, np.zeros(people.n_returns, dtype=bool),
+                                np.zeros((c.n_points, 3), dtype=np.float32), np.zeros(c.n_points, dtype=bool),
+                                False, people.reason, people.n_invalid, people.n_candidates,
+                                examined=people.examined)
+        # the one followed, else the first: the one grown from the largest cluster
+        k = next((i for i, p in enumerate(people.people) if p.prior == 0), 0)
+        person = people.people[k]
+        self._follow = Prior(person.centroid[[0, 2]], person.top, 0, person.s_wedge, person.wedge_budget)
+        self._frames_since_seen = 0
+        sampled, valid = sample_points(person.g_points, c.n_points, self._rng)
+        return Segmentation(people.world_points, people.foreground([k]), sampled, valid, True, people.reason,
+                            people.n_invalid, people.n_candidates, person.centroid, people.examined)
+
+    # --- the pure step ----------------------------------------------------------------------------
+
+    def _none(self, n: int, world_points, reason: str, n_invalid: int = 0, n_candidates: int = 0,
+              examined: np.ndarray | None = None) -> PeopleSegmentation:
+        return PeopleSegmentation(world_points, (), n, reason, n_invalid, n_candidates, examined)
 
     def _candidates(self, s_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(world points (M, 3), valid (M,), candidate (M,)) of returns ``s_points`` (M, 3): valid
@@ -233,97 +349,99 @@ class Segmenter:
             candidate &= world_points[:, 1] > self.config.floor_clearance
         return world_points, ok, candidate
 
-    def apply(self, s_points) -> Segmentation:
-        """Segment one frame of returns ``s_points`` (N, 3) in the sensor frame."""
-        return self._apply(s_points, thin=True)
+    def segment(self, s_points, priors: tuple[Prior, ...] | list[Prior] = ()) -> PeopleSegmentation:
+        """Every candidate person in one frame of returns ``s_points`` (N, 3, sensor frame), given
+        the tracker's ``priors`` of the people it follows (their predicted places split two
+        people who touch; their wedges say where a thinned frame looks closely). Nothing is
+        remembered from one call to the next."""
+        return self._segment(s_points, tuple(priors), thin=True)
 
-    def _apply(self, s_points, *, thin: bool) -> Segmentation:
-        """``apply``; ``thin`` False examines a followed person's frame at the full stride and wedge
-        budget (the second look at a frame the thin one found no one in)."""
+    def _segment(self, s_points, priors: tuple[Prior, ...], *, thin: bool) -> PeopleSegmentation:
+        """``segment``; ``thin`` False examines the followed people's frame at the full stride and
+        wedge budget (the second look at a frame the thin one found no one in)."""
         s_points = np.asarray(s_points, dtype=np.float32)
         if s_points.size == 0:
-            return self._empty(0, np.zeros((0, 3), np.float32), "empty frame")
+            return self._none(0, np.zeros((0, 3), np.float32), "empty frame")
         if s_points.ndim != 2 or s_points.shape[1] != 3:
             raise CalibrationError(f"frame has shape {s_points.shape}, expected (N, 3) points")
         c = self.config
         n = len(s_points)
         k = stride(n, c.max_returns)
+        wedges = [p for p in priors if p.s_wedge is not None] if k > 1 else []
+        first = 0  # the first examined row that came from the wedges
         if k == 1:
             look, tracked = None, False  # look: the frame index of each examined return (None: row i is return i)
             world_points, ok, candidate = self._candidates(s_points)
-        else:  # a dense frame: every k-th return, and around where the person was (calibration.thinning)
-            look, world_points, ok, candidate, tracked = self._examine(s_points, k, thin)
+        else:  # a dense frame: every k-th return, and around where the people were (calibration.thinning)
+            look, world_points, ok, candidate, tracked, first = self._examine(s_points, k, thin, wedges)
         n_invalid = int(len(ok) - ok.sum())
         dropped = f" ({n_invalid} NaN/inf/zero returns dropped)" if n_invalid else ""
         if n_invalid == len(ok):
-            return self._empty(n, world_points, f"no valid returns{dropped}", n_invalid, examined=look)
+            return self._none(n, world_points, f"no valid returns{dropped}", n_invalid, examined=look)
         index = np.flatnonzero(candidate)  # rows of world_points
-        person = None if len(index) == 0 else self._choose_person(world_points[index])
-        if person is None and tracked:
-            # not in the wedge nor the thin stride (a person cut by the field of view, a jump,
+        groups = [] if len(index) == 0 else self._people(world_points[index], priors)
+        if not groups and tracked:
+            # not in the wedges nor the thin stride (a person cut by the field of view, a jump,
             # someone new): this frame is looked at again with the full stride and wedge budget,
             # and if that finds no one either, searched as if no one were followed (the stride's
             # candidates seed their gaps; a jumped person is outside the wedge)
             if not thin:
-                self._s_wedge = None
-            return self._apply(s_points, thin=False)
+                priors = tuple(dataclasses.replace(p, s_wedge=None) for p in priors)
+            return self._segment(s_points, priors, thin=False)
         if len(index) == 0:
-            return self._empty(n, world_points, f"only background{dropped}", n_invalid, examined=look)
-
+            return self._none(n, world_points, f"only background{dropped}", n_invalid, examined=look)
         n_candidates = len(index)
-        if person is None:
-            return self._empty(
-                n, world_points, f"no plausible person among {len(index)} foreground returns{dropped}",
-                n_invalid, len(index), examined=look,
-            )
-        index = index[person]
-        if k > 1:
-            g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
-            if not tracked and g_normals is not None and len(index) < c.n_points and c.roi_returns > 0:
-                look, world_points, ok, index = self._grow_in_wedge(s_points, k, g_normals, look, world_points, ok,
-                                                                    index)
-                g_normals = wedge_normals(world_points[index], self._t, c.roi_pad)
-            self._s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
-            self._wedge_budget = self._next_wedge_budget(index) if tracked else c.roi_returns
-        if c.regrow_radius > 0:
-            index = np.concatenate([index, self._regrow(world_points, index, ok)])
-        foreground = np.zeros(n, dtype=bool)
-        foreground[index if look is None else look[index]] = True
-        g_person = world_points[index]
-        centroid = g_person.T.copy().sum(axis=1) / len(g_person)  # (3,) the mean (see _box)
-        self._last_centroid = centroid[[0, 2]]
-        self._frames_since_seen = 0
+        if not groups:
+            return self._none(n, world_points, f"no plausible person among {len(index)} foreground returns{dropped}",
+                              n_invalid, n_candidates, examined=look)
+        people = []
+        for members, prior in groups:
+            rows = index[members]
+            s_wedge, budget = None, c.roi_returns
+            if k > 1:
+                g_normals = wedge_normals(world_points[rows], self._t, c.roi_pad)
+                if not tracked and g_normals is not None and len(rows) < c.n_points and c.roi_returns > 0:
+                    look, world_points, ok, rows = self._grow_in_wedge(s_points, k, g_normals, look, world_points,
+                                                                       ok, rows)
+                    g_normals = wedge_normals(world_points[rows], self._t, c.roi_pad)
+                s_wedge = None if g_normals is None else g_normals @ self._R.T  # normals in the sensor frame
+                if tracked and prior >= 0 and priors[prior].s_wedge is not None:
+                    budget = self._next_wedge_budget(rows, first, s_points[look[first:]], priors[prior].s_wedge)
+            if c.regrow_radius > 0:
+                rows = np.concatenate([rows, self._regrow(world_points, rows, ok)])
+            g_person = world_points[rows]
+            lo, hi = _box(g_person)
+            centroid = g_person.T.copy().sum(axis=1) / len(g_person)  # (3,) the mean (see _box)
+            people.append(PersonCluster(rows, g_person, centroid.astype(np.float64), lo, hi, prior, s_wedge, budget))
+        if c.regrow_radius > 0 and len(people) > 1:  # a return regrown into two people stays the first's
+            taken = np.zeros(len(world_points), dtype=bool)
+            kept = []
+            for p in people:
+                rows = p.rows[~taken[p.rows]]
+                taken[rows] = True
+                kept.append(dataclasses.replace(p, rows=rows, g_points=world_points[rows]) if len(rows) < len(
+                    p.rows) else p)
+            people = kept
+        return PeopleSegmentation(world_points, tuple(people), n, f"ok{dropped}", n_invalid, n_candidates, look)
 
-        sampled = np.zeros((c.n_points, 3), dtype=np.float32)
-        valid = np.zeros(c.n_points, dtype=bool)
-        if len(g_person) > c.n_points:
-            pick = self._rng.choice(len(g_person), c.n_points, replace=False)
-            sampled[:] = g_person[pick]
-            valid[:] = True
-        else:
-            sampled[: len(g_person)] = g_person
-            valid[: len(g_person)] = True
-        return Segmentation(
-            world_points=world_points, foreground=foreground, sampled=sampled, valid=valid,
-            found=True, reason=f"ok{dropped}", n_invalid=n_invalid, n_candidates=n_candidates,
-            centroid=centroid, examined=look,
-        )
-
-    def _examine(self, s_points: np.ndarray, k: int,
-                 thin: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
-        """(frame indices (M,), world points (M, 3), valid (M,), candidate (M,), tracked) of the
-        returns a thinned frame examines: every k-th, then the wedge around the person followed
-        (tracked; ``thin``: the stride at ``follow_returns`` and the wedge's sized budget), or the
-        stride candidates' gaps when no one is followed."""
+    def _examine(self, s_points: np.ndarray, k: int, thin: bool,
+                 wedges: list[Prior]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, int]:
+        """(frame indices (M,), world points (M, 3), valid (M,), candidate (M,), tracked, first) of
+        the returns a thinned frame examines: every k-th, then the wedges around the people
+        followed (tracked; ``thin``: the stride at ``follow_returns`` and each wedge's sized
+        budget; rows from ``first`` on are the wedges'), or the stride candidates' gaps when no
+        one is followed."""
         c = self.config
         n = len(s_points)
-        if self._s_wedge is not None and self._frames_since_seen < c.lost_after:
-            # the wedge holds the person; the stride only watches the rest of the room
+        if wedges:
+            # the wedges hold the people; the stride only watches the rest of the room
             k = max(k, stride(n, c.follow_returns)) if thin else k
             look, s_look = np.arange(0, n, k), s_points[::k]
-            fine = self._in_wedge(s_points, k, self._s_wedge, s_look, self._wedge_budget if thin else c.roi_returns)
-            self._wedge_rows = (len(look), len(fine))
-            return np.concatenate([look, fine]), *self._candidates(np.concatenate([s_look, s_points[fine]])), True
+            fines = [self._in_wedge(s_points, k, p.s_wedge, s_look, p.wedge_budget if thin else c.roi_returns)
+                     for p in wedges]
+            fine = fines[0] if len(fines) == 1 else np.unique(np.concatenate(fines))
+            return (np.concatenate([look, fine]), *self._candidates(np.concatenate([s_look, s_points[fine]])), True,
+                    len(look))
         look, s_look = np.arange(0, n, k), s_points[::k]
         world_points, ok, candidate = self._candidates(s_look)
         if c.roi_returns > 0 and candidate.any():
@@ -334,7 +452,7 @@ class Segmenter:
             if len(fine):
                 parts = zip((look, world_points, ok, candidate), (fine, *self._candidates(s_points[fine])))
                 look, world_points, ok, candidate = (np.concatenate(pair) for pair in parts)
-        return look, world_points, ok, candidate, False
+        return look, world_points, ok, candidate, False, len(look)
 
     def _grow_in_wedge(self, s_points, k, g_normals, look, world_points, ok, index):
         """A person found with fewer returns than the network takes, on a frame that followed no
@@ -354,16 +472,17 @@ class Segmenter:
         return (np.concatenate([look, fine]), np.concatenate([world_points, w_fine]), np.concatenate([ok, ok_fine]),
                 index)
 
-    def _next_wedge_budget(self, index: np.ndarray) -> int:
-        """The wedge's budget for the next frame, from this one's person (rows ``index`` of the
-        examined returns): enough that about ``person_returns`` of its sample are the person's,
-        at most ``roi_returns``. A near person on a depth camera fills half its wedge, and twice
-        the returns the network samples from cost clustering time for nothing; a far one on a
-        sparse sensor keeps the whole budget."""
+    def _next_wedge_budget(self, rows: np.ndarray, first: int, s_fine: np.ndarray, s_wedge: np.ndarray) -> int:
+        """The wedge's budget for the next frame, from this one's person (``rows`` of the examined
+        returns; those from ``first`` on, sensor points ``s_fine``, came from the wedges, the
+        person's own ``s_wedge`` among them): enough that about ``person_returns`` of its sample
+        are the person's, at most ``roi_returns``. A near person on a depth camera fills half its
+        wedge, and twice the returns the network samples from cost clustering time for nothing; a
+        far one on a sparse sensor keeps the whole budget."""
         c = self.config
-        first, count = self._wedge_rows
-        share = int(np.count_nonzero(index >= first))  # the person's returns the wedge gave
-        if c.person_returns <= 0 or share == 0:
+        share = int(np.count_nonzero(rows >= first))  # the person's returns the wedges gave
+        count = int(np.count_nonzero(in_wedge(s_fine, s_wedge)))  # the returns its own wedge gave
+        if c.person_returns <= 0 or share == 0 or count == 0:
             return c.roi_returns
         return int(np.clip(-(-c.person_returns * count // share), min(c.person_returns, c.roi_returns), c.roi_returns))
 
@@ -452,7 +571,8 @@ class Segmenter:
                 break
             size *= 1.6
         if len(reps) > c.max_cluster_points:
-            pick = self._rng.choice(len(reps), c.max_cluster_points, replace=False)
+            # a fresh generator each frame: the step remembers nothing
+            pick = np.random.default_rng(c.seed).choice(len(reps), c.max_cluster_points, replace=False)
             labels = self._dbscan(reps[pick])
             distance, nearest = cKDTree(reps[pick]).query(reps, k=1)
             labels = np.where(distance <= c.eps, labels[nearest], -1)
@@ -469,15 +589,25 @@ class Segmenter:
         width = float(np.hypot(hi[0] - lo[0], hi[2] - lo[2]))
         return hi[1] - lo[1] >= c.min_height_extent and hi[1] <= c.max_top and width <= c.max_width
 
-    def _choose_person(self, g_points: np.ndarray) -> np.ndarray | None:
-        """Indices into ``g_points`` (M, 3) of the person's returns, or None."""
+    def _people(self, g_points: np.ndarray, priors: tuple[Prior, ...]) -> list[tuple[np.ndarray, int]]:
+        """Every person in the candidate returns ``g_points`` (M, 3): [(indices into g_points, the
+        prior that claimed it or -1)], the claimed first (in the priors' order), then by the size of
+        the cluster each grew from.
+
+        Clusters of a person's size are people; each prior claims those whose box holds its
+        prediction, else the nearest within its gate (``max_jump`` a frame since seen).
+        Fragments (an arm cut off by self-occlusion) within ``merge_gap`` of a person's box join
+        it while the whole keeps a person's size, unless different priors claim them. A cluster
+        that two priors claim (two people touching) is split between them (``_split_by_priors``);
+        an unclaimed one with two heads apart is split where the heads part (``_split_by_heads``).
+        """
         c = self.config
         if len(g_points) < c.min_cluster_points:
-            return None
+            return []
         labels, voxel, reps = self._cluster(g_points)
         n_labels = int(labels.max()) + 1 if len(labels) else 0
         if n_labels == 0:
-            return None
+            return []
         order = np.argsort(labels, kind="stable")
         counts = np.bincount(labels[labels >= 0], minlength=n_labels)
         starts = np.concatenate([[0], np.cumsum(counts)]) + int((labels < 0).sum())
@@ -488,42 +618,152 @@ class Segmenter:
         his = np.maximum.reduceat(columns, first, axis=1).T
         centroids = (np.add.reduceat(columns.astype(np.float64), first, axis=1) / counts).T[:, [0, 2]]  # (L, 2)
         members = [order[starts[k] : starts[k + 1]] for k in range(n_labels)]
-        candidates = [k for k in range(n_labels)
-                      if counts[k] >= c.min_cluster_points and self._plausible(los[k], his[k])]
-        if not candidates:
-            return None
-        chosen = None
-        if self._last_centroid is not None and self._frames_since_seen < c.lost_after:
-            gate = c.max_jump * (1 + self._frames_since_seen)
-            distance = np.linalg.norm(centroids[candidates] - self._last_centroid, axis=1)
-            if distance.min() <= gate:
-                chosen = candidates[int(np.argmin(distance))]
-        if chosen is None:
-            chosen = max(candidates, key=lambda k: len(members[k]))
-        # Fragments of the same body (an arm or a head parted from the torso by occlusion or a
-        # sparse far grid) lie within merge_gap of its bounding box; take them while the whole
-        # still has a person's size.
-        lo, hi = los[chosen].copy(), his[chosen].copy()
-        parts = [members[chosen]]
-        gaps = np.linalg.norm(np.maximum(0.0, np.maximum(los - hi, lo - his)), axis=1)
-        for k in np.argsort(gaps):
-            if k == chosen or gaps[k] > c.merge_gap:
-                continue
-            new_lo, new_hi = np.minimum(lo, los[k]), np.maximum(hi, his[k])
-            if self._plausible(new_lo, new_hi):
-                lo, hi = new_lo, new_hi
-                parts.append(members[k])
-        person = np.concatenate(parts) if len(parts) > 1 else parts[0]
-        if c.nb_neighbors > 0:
-            # On the voxel representatives: as good at finding strays, a fraction of the cost.
-            person_voxels = np.unique(voxel[person])
-            if len(person_voxels) > c.nb_neighbors + 1:
-                cloud = o3d.geometry.PointCloud(
-                    o3d.utility.Vector3dVector(reps[person_voxels].astype(np.float64))
-                )
-                _, kept = cloud.remove_statistical_outlier(nb_neighbors=c.nb_neighbors, std_ratio=c.std_ratio)
-                keep_voxel = np.zeros(len(reps), dtype=bool)
-                keep_voxel[person_voxels[np.asarray(kept, dtype=np.int64)]] = True
-                person = person[keep_voxel[voxel[person]]]
-        return person
+        sized = [k for k in range(n_labels) if counts[k] >= c.min_cluster_points and self._plausible(los[k], his[k])]
+        if not sized:
+            return []
+        claims: dict[int, list[int]] = {}
+        for j, prior in enumerate(priors):
+            at = np.asarray(prior.centroid, dtype=np.float64)
+            # every cluster whose box holds the prediction (people touching make one), else the nearest
+            inside = [k for k in sized if (los[k][[0, 2]] - CLAIM_PAD <= at).all() and (at <= his[k][[0, 2]]
+                                                                                      + CLAIM_PAD).all()]
+            if not inside:
+                distance = np.linalg.norm(centroids[sized] - at, axis=1)
+                i = int(np.argmin(distance))
+                inside = [sized[i]] if distance[i] <= c.max_jump * (1 + prior.unseen) else []
+            for k in inside:
+                claims.setdefault(k, []).append(j)
+        # people: [lo, hi, [cluster indices], [prior indices]]; the claimed ones first, then by size
+        people: list[list] = []
+        rank = sorted(sized, key=lambda k: (min(claims.get(k, [len(priors)])), -counts[k]))
+        for k in rank:
+            gaps = [float(np.linalg.norm(np.maximum(0.0, np.maximum(los[k] - p[1], p[0] - his[k])))) for p in people]
+            target = None
+            for i in np.argsort(gaps) if gaps else []:
+                p = people[i]
+                if gaps[i] > c.merge_gap:
+                    break
+                if claims.get(k) and p[3] and not set(claims[k]) & set(p[3]):
+                    continue  # two people the priors know apart
+                if self._plausible(np.minimum(p[0], los[k]), np.maximum(p[1], his[k])):
+                    target = p
+                    break
+            if target is None:
+                people.append([los[k].copy(), his[k].copy(), [k], list(claims.get(k, []))])
+            else:
+                target[0], target[1] = np.minimum(target[0], los[k]), np.maximum(target[1], his[k])
+                target[2].append(k)
+                target[3].extend(j for j in claims.get(k, []) if j not in target[3])
+        # the fragments too small to be a person join the nearest one within merge_gap
+        small = [k for k in range(n_labels) if k not in set(sized)]
+        for k in small:
+            gaps = [float(np.linalg.norm(np.maximum(0.0, np.maximum(los[k] - p[1], p[0] - his[k])))) for p in people]
+            for i in np.argsort(gaps):
+                p = people[i]
+                if gaps[i] > c.merge_gap:
+                    break
+                new_lo, new_hi = np.minimum(p[0], los[k]), np.maximum(p[1], his[k])
+                if self._plausible(new_lo, new_hi):
+                    p[0], p[1] = new_lo, new_hi
+                    p[2].append(k)
+                    break
+        out: list[tuple[np.ndarray, int]] = []
+        for _lo, _hi, parts, claimed in people:
+            person = np.concatenate([members[k] for k in parts]) if len(parts) > 1 else members[parts[0]]
+            if len(claimed) > 1:
+                out.extend(self._split_by_priors(g_points, person, [priors[j] for j in claimed], claimed))
+            elif claimed:
+                out.append((person, claimed[0]))
+            else:
+                out.extend((part, -1) for part in self._split_by_heads(g_points, person))
+        out = [(self._without_strays(part, voxel, reps), prior) for part, prior in out]
+        return [(part, prior) for part, prior in out if len(part)]
 
+    def _split_by_priors(self, g_points: np.ndarray, person: np.ndarray, priors: list[Prior],
+                         claimed: list[int]) -> list[tuple[np.ndarray, int]]:
+        """One cluster that several people's priors claim (people touching: a hug, a handshake),
+        split among them: each return to the nearest of their centres in x, z, the centres
+        starting at the predictions and moved to their parts' means (three Lloyd steps). A part
+        too small or not of a person's shape goes to the nearest other one."""
+        c = self.config
+        xz = g_points[person][:, [0, 2]].astype(np.float64)  # (P, 2)
+        centres = np.array([np.asarray(p.centroid, dtype=np.float64) for p in priors])  # (K, 2)
+        for _ in range(3):
+            nearest = np.argmin(((xz[:, None, :] - centres[None]) ** 2).sum(axis=2), axis=1)
+            for j in range(len(centres)):
+                if (nearest == j).any():
+                    centres[j] = xz[nearest == j].mean(axis=0)
+        nearest = np.argmin(((xz[:, None, :] - centres[None]) ** 2).sum(axis=2), axis=1)
+        keep = []
+        for j in range(len(centres)):
+            part = person[nearest == j]
+            if len(part) >= c.min_cluster_points and self._plausible(*_box(g_points[part])):
+                keep.append(j)
+        if len(keep) < 2:
+            mean = xz.mean(axis=0)
+            best = min(range(len(centres)), key=lambda j: float(np.linalg.norm(np.asarray(priors[j].centroid) - mean)))
+            return [(person, claimed[best])]
+        nearest = np.array(keep)[np.argmin(((xz[:, None, :] - centres[keep][None]) ** 2).sum(axis=2), axis=1)]
+        return [(person[nearest == j], claimed[j]) for j in keep]
+
+    def _split_by_heads(self, g_points: np.ndarray, person: np.ndarray) -> list[np.ndarray]:
+        """A cluster no prior claims, cut in two where the tops of two people part: along its
+        main horizontal axis, the highest return of each ``HEAD_BIN`` slice gives a skyline; two
+        peaks at least ``HEAD_APART`` apart, both above ``HEAD_MIN``, with the skyline between
+        them ``HEAD_DIP`` below the lower and nothing under the cut within ``FEET_GAP`` of the floor,
+        are two people (one person's raised hands are peaks too, but a leg stands under the dip
+        between hand and head). Else the cluster as is."""
+        c = self.config
+        g = g_points[person].astype(np.float64)
+        xz = g[:, [0, 2]] - g[:, [0, 2]].mean(axis=0)
+        if len(g) < 2 * c.min_cluster_points:
+            return [person]
+        _, _, vt = np.linalg.svd(xz, full_matrices=False)
+        along = xz @ vt[0]  # (P,) m along the main axis
+        if along.max() - along.min() < HEAD_APART:
+            return [person]
+        bins = np.floor((along - along.min()) / HEAD_BIN).astype(np.int64)
+        sky = np.full(int(bins.max()) + 1, -np.inf)
+        np.maximum.at(sky, bins, g[:, 1])
+        ground = np.full(len(sky), np.inf)  # the lowest return of each slice
+        np.minimum.at(ground, bins, g[:, 1])
+        apart = int(round(HEAD_APART / HEAD_BIN))
+        # the cuts: slices with no return within FEET_GAP of the floor (no one's leg under them)
+        cuttable = np.isfinite(sky) & (ground >= FEET_GAP)
+        inner = sky[1:-1]
+        peaks = [i + 1 for i in np.flatnonzero((inner >= sky[:-2]) & (inner >= sky[2:]) & (inner >= HEAD_MIN))]
+        best = None
+        for a in peaks:
+            for b in peaks:
+                if b < a + apart:
+                    continue
+                cuts = np.flatnonzero(cuttable[a + 1 : b]) + a + 1
+                if not len(cuts):
+                    continue
+                cut = int(cuts[np.argmin(sky[cuts])])
+                depth = min(sky[a], sky[b]) - sky[cut]
+                if depth >= HEAD_DIP and (best is None or depth > best[0]):
+                    best = (depth, cut)
+        if best is None:
+            return [person]
+        parts = [person[bins < best[1]], person[bins >= best[1]]]
+        # and each part stands on the floor (one person's arm, cut off at the shoulder, does not)
+        if all(len(p) >= c.min_cluster_points and self._plausible(*_box(g_points[p]))
+               and g_points[p][:, 1].min() < FEET_GAP for p in parts):
+            return parts
+        return [person]
+
+    def _without_strays(self, person: np.ndarray, voxel: np.ndarray, reps: np.ndarray) -> np.ndarray:
+        """``person`` less its statistical outliers, found on the voxel representatives: as good
+        at finding strays, a fraction of the cost."""
+        c = self.config
+        if c.nb_neighbors <= 0:
+            return person
+        person_voxels = np.unique(voxel[person])
+        if len(person_voxels) <= c.nb_neighbors + 1:
+            return person
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reps[person_voxels].astype(np.float64)))
+        _, kept = cloud.remove_statistical_outlier(nb_neighbors=c.nb_neighbors, std_ratio=c.std_ratio)
+        keep_voxel = np.zeros(len(reps), dtype=bool)
+        keep_voxel[person_voxels[np.asarray(kept, dtype=np.int64)]] = True
+        return person[keep_voxel[voxel[person]]]

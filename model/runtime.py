@@ -29,6 +29,7 @@ interchangeable: the tests hold all three to the eager model's poses.
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 import warnings
@@ -228,6 +229,7 @@ class PoseEstimator:
         self.cfg: MovinConfig = model.cfg
         self.norm = norm
         self.z_mode = z
+        self._seed = seed
         self.generator = torch.Generator().manual_seed(seed)
         self.skeleton: Skeleton = bandai_skeleton()
         self.tpose = bandai_tpose_rotations()
@@ -251,6 +253,14 @@ class PoseEstimator:
         model = MovinCVAE(MovinConfig.from_dict(ck["config"]))
         model.load_state_dict(ck["state_dict"])
         return cls(model, Normaliser.from_state(ck["normaliser"]), **kwargs)
+
+    def fork(self) -> PoseEstimator:
+        """Another person's estimator: the same network, graphs and statistics, its own history,
+        previous pose and generator (seeded as this one was)."""
+        other = copy.copy(self)
+        other.generator = torch.Generator().manual_seed(self._seed)
+        other.reset()
+        return other
 
     @property
     def history_seconds(self) -> tuple[float, ...]:

@@ -23,17 +23,22 @@ def _parser() -> argparse.ArgumentParser:
 
     ap.add_argument("--sensor", default="mlx", choices=tuple(PROFILES), metavar="PROFILE",
                     help=f"sensor profile: {', '.join(PROFILES)} (default mlx; docs/simulator.md)")
-    ap.add_argument("clip", help="a BVH clip with the Bandai Namco skeleton (any frame rate; resampled to the "
-                                 "sensor's)")
+    ap.add_argument("clips", nargs="+", metavar="CLIP",
+                    help="a BVH clip with the Bandai Namco skeleton (any frame rate; resampled to the sensor's); "
+                         "two or three clips: as many performers, each on a path of --layout (sim.people)")
+    ap.add_argument("--layout", default="cross", choices=("cross", "behind", "meet"),
+                    help="with several clips: cross (they pass each other, one hidden behind the other), "
+                         "behind (one passes behind the other), meet (they walk up to each other); default cross")
     ap.add_argument("-o", "--output", help="session file to write (.npz)")
     ap.add_argument("--seed", type=int, default=0, help="everything random comes from it (default 0)")
     ap.add_argument("--empty-frames", type=int, default=0, metavar="N",
                     help="frames of the empty room before the clip starts (default 0)")
-    ap.add_argument("--body", default="original", type=_body_arg, metavar="BODY",
+    ap.add_argument("--body", action="append", type=_body_arg, metavar="BODY",
                     help="original: capsules on the clip's skeleton; random: capsules, proportions from the "
                          "seed; mesh: a skinned Anny body drawn from the seed (training draw); mesh-test: one "
                          "of the held-out phenotypes; mesh:height=0.6,weight=0.7,clothing=skirt,... (or "
-                         "stature=1.62 in metres, age_years=30): explicit values (docs/simulator.md)")
+                         "stature=1.62 in metres, age_years=30): explicit values (docs/simulator.md); default "
+                         "original. With several clips, once for all or once per clip, in their order")
     ap.add_argument("--sensor-height", type=float, default=1.0, metavar="M",
                     help="sensor height above the floor, metres (default 1.0)")
     ap.add_argument("--distance", type=float, default=3.0, metavar="M",
@@ -52,7 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--room", default="random", choices=("random", "floor", "none"),
                     help="random: walls, ceiling and props from the seed; floor: a floor only")
     ap.add_argument("--gt-bvh", metavar="GT.bvh",
-                    help="write the ground-truth motion (sensor rate, on the body simulated) as BVH")
+                    help="write the ground-truth motion (sensor rate, on the body simulated) as BVH; several "
+                         "clips: one file per performer, GT.p1.bvh, GT.p2.bvh, ... in the order of the clips")
     ap.add_argument("--gt-rate", type=float, default=None, metavar="HZ",
                     help="write --gt-bvh at this rate instead (60: against `movin infer --rate 60`), from "
                     "the same first frame")
@@ -91,6 +97,15 @@ def _check_output(path: str | None, suffix: str, option: str) -> Path | None:
 def cmd_simulate(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     from model.bvh import BVHError
+
+    bodies = args.body or ["original"]
+    if len(args.clips) > 1:
+        return _simulate_people(args, bodies)
+    args.clip = args.clips[0]
+    args.body = bodies[0]
+    if len(bodies) > 1:
+        print("movin simulate: error: one clip, one --body", file=sys.stderr)
+        return 2
 
     try:
         out = _check_output(args.output, ".npz", "-o")
@@ -163,6 +178,58 @@ def cmd_simulate(argv: list[str]) -> int:
             mesh = (rig.body_vertices(frame - rig.empty_frames), rig.body.triangles)
         render_preview(session, frame, preview, mesh=mesh)
         print(f"wrote {preview} (frame {frame})")
+    return 0
+
+
+def _simulate_people(args, bodies: list[str]) -> int:
+    """``movin simulate A.bvh B.bvh [C.bvh]``: several performers (``sim.people``)."""
+    from model.bvh import BVHError
+    from sim.people import MAX_PERFORMERS, PeopleRig, gt_bvh_paths, people_session_arrays
+
+    try:
+        out = _check_output(args.output, ".npz", "-o")
+        gt_path = _check_output(args.gt_bvh, ".bvh", "--gt-bvh")
+        if out is None and gt_path is None:
+            raise ValueError("nothing to write: give -o SESSION.npz and/or --gt-bvh GT.bvh")
+        unsupported = [name for name, v in (("--preview", args.preview), ("--gt-rate", args.gt_rate),
+                                            ("--heading", args.heading), ("--pitch", args.pitch)) if v is not None]
+        if unsupported:
+            raise ValueError(f"{', '.join(unsupported)}: not with several clips")
+        if len(args.clips) > MAX_PERFORMERS:
+            raise ValueError(f"{len(args.clips)} clips: at most {MAX_PERFORMERS} performers")
+        if len(bodies) not in (1, len(args.clips)):
+            raise ValueError(f"{len(bodies)} --body for {len(args.clips)} clips: give one, or one per clip")
+        for clip in args.clips:
+            if not Path(clip).is_file():
+                raise ValueError(f"no BVH clip at {clip!r}")
+        rig = PeopleRig(args.clips, layout=args.layout, seed=args.seed, empty_frames=args.empty_frames,
+                        bodies=bodies if len(bodies) > 1 else bodies[0], profile=args.sensor,
+                        sensor_height=args.sensor_height, room="floor" if args.room == "floor" else "random",
+                        noise_std=args.noise, dropout=args.dropout, body_dropout=args.body_dropout)
+    except (ValueError, BVHError, FileNotFoundError, KeyError) as e:
+        print(f"movin simulate: error: {e}", file=sys.stderr)
+        return 2
+    session = people_session_arrays(rig)
+    off = session["frame_offsets"]
+    person = session["person"]
+    seen = [np.median([np.count_nonzero(person[off[k]:off[k + 1]] == i + 1)
+                       for k in range(rig.empty_frames, rig.n_frames)]) for i in range(rig.n_people)]
+    print(f"simulated {rig.n_frames} frames ({rig.empty_frames} empty + {rig.n_clip_frames} of the clips, "
+          f"{rig.spec.rate_hz:g} Hz) of {rig.profile.name}, {rig.n_people} performers ({args.layout}): "
+          f"{np.diff(off).mean():.0f} returns a frame, on each performer (median) "
+          f"{', '.join(f'{s:.0f}' for s in seen)}")
+    if out is not None:
+        from sim.session import save_session
+
+        save_session(out, session)
+        print(f"wrote {out}")
+    if gt_path is not None:
+        from model.bvh import write_bvh
+
+        for rig_i, path in zip(rig.rigs, gt_bvh_paths(gt_path, rig.n_people), strict=True):
+            write_bvh(path, rig_i.gt, positions="all")
+            print(f"wrote {path} (ground truth, {rig.n_clip_frames} frames at {rig.spec.rate_hz:g} Hz; frame k "
+                  f"is session frame {rig.empty_frames} + k)")
     return 0
 
 

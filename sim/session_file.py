@@ -8,7 +8,8 @@ an uncompressed ``.npz`` that loads with ``np.load`` and no pickle.
 
 Required: ``points`` (P, 3) float sensor frame and ``frame_offsets`` (F+1,) int, from 0, never
 decreasing, ending at P. Checked when present: ``timestamps`` (F,), ``foreground`` (P,),
-``empty_frames`` (0..F), ``T_world_sensor`` (4, 4), ``sensor`` (a ``SensorSpec`` JSON string).
+``empty_frames`` (0..F), ``T_world_sensor`` (4, 4), ``sensor`` (a ``SensorSpec`` JSON string),
+``person`` (P,) integers 0..``people`` (several performers: ``sim.people``).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ class SessionFile:
         self.points = points.astype(np.float32, copy=False)  # (P, 3) sensor frame
         self.offsets = offsets.astype(np.int64, copy=False)  # (F+1,)
         F, P = self.n_frames, len(points)
-        for key, shape in (("timestamps", (F,)), ("foreground", (P,)), ("T_world_sensor", (4, 4))):
+        for key, shape in (("timestamps", (F,)), ("foreground", (P,)), ("T_world_sensor", (4, 4)), ("person", (P,))):
             if key in self.arrays and np.shape(self.arrays[key]) != shape:
                 raise SessionFileError(f"{where}: {key!r} has shape {np.shape(self.arrays[key])}, expected {shape}")
         if "empty_frames" in self.arrays:
@@ -57,6 +58,12 @@ class SessionFile:
             if np.ndim(e) != 0 or not np.issubdtype(np.asarray(e).dtype, np.integer) or not 0 <= int(e) <= F:
                 raise SessionFileError(f"{where}: 'empty_frames' is {np.asarray(e).tolist()!r}, "
                                        f"expected an integer in 0..{F}")
+        if "person" in self.arrays:
+            person = np.asarray(self.arrays["person"])
+            n = int(self.arrays["people"]) if "people" in self.arrays else 0
+            if not np.issubdtype(person.dtype, np.integer) or (len(person) and not (0 <= person.min() and
+                                                                                    person.max() <= n)):
+                raise SessionFileError(f"{where}: 'person' must hold integers 0..{n} (the 'people' count)")
         self.sensor: SensorSpec | None = None
         if "sensor" in self.arrays:
             try:
@@ -112,6 +119,11 @@ class SessionFile:
     def empty_frames(self) -> int:
         """Leading frames of the empty room (0 when the file does not say)."""
         return int(self.arrays["empty_frames"]) if "empty_frames" in self.arrays else 0
+
+    @property
+    def people(self) -> int:
+        """Performers in the session: 1 unless ``sim.people`` made it with more."""
+        return int(self.arrays["people"]) if "people" in self.arrays else 1
 
     @property
     def foreground(self) -> np.ndarray | None:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from server_doubles import FakeEstimator
 
-from calibration.segment import Segmentation
+from calibration.segment import PeopleSegmentation, Segmentation
 from server.hub import Hub
 from server.metrics import Metrics, labels
 from server.session import InvalidTransition, Session, SessionBusy, SessionState, StateMachine
@@ -74,6 +74,9 @@ class _Scene:
         n = len(s_points)
         return Segmentation(s_points, np.zeros(n, bool), np.zeros((256, 3), np.float32), np.full(256, self.found),
                             self.found, "ok" if self.found else "no person")
+
+    def segment(self, s_points, priors=()):
+        return PeopleSegmentation.of(self.apply(s_points))
 
 
 class _Calibrator:

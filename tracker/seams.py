@@ -17,13 +17,15 @@ from model.pose import PoseFrame
 from model.skeleton import Skeleton
 
 if TYPE_CHECKING:
-    from calibration.segment import Segmentation
+    from calibration.segment import PeopleSegmentation, Prior
     from calibration.store import Calibration
 
 
 @runtime_checkable
 class Estimator(Protocol):
-    """A causal pose estimator of one person: ``step`` once per frame, ``reset`` between people."""
+    """A causal pose estimator of one person: ``step`` once per frame, ``reset`` between people.
+    The tracker makes one per person: ``fork()`` where the estimator has it (a copy with its own
+    state sharing the network), else a deep copy."""
 
     skeleton: Skeleton
 
@@ -46,9 +48,10 @@ class PoseFilter(Protocol):
 
 
 class Segmenter(Protocol):
-    """Sensor points (N, 3) -> the person, in the calibrated world."""
+    """Sensor points (N, 3) and the priors of the people followed -> every candidate person, in
+    the calibrated world; a pure step (``calibration.segment.Segmenter.segment``)."""
 
-    def apply(self, s_points: np.ndarray) -> Segmentation: ...
+    def segment(self, s_points: np.ndarray, priors: tuple[Prior, ...] = ()) -> PeopleSegmentation: ...
 
 
 class SegmenterFactory(Protocol):
