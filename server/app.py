@@ -145,7 +145,8 @@ class Server:
             smoother = make_smoother(estimator) if self.settings.smoothing else None
             body_scale = make_body_scale(estimator) if self.settings.body_scale else None
             tracker = LiveTracker(estimator, ik=ik, smoother=smoother, segmenter_factory=self._segmenter_factory,
-                                  lost_after=self.settings.lost_after, sensor=sensor, body_scale=body_scale)
+                                  lost_after=self.settings.lost_after, sensor=sensor, body_scale=body_scale,
+                                  max_people=self.settings.max_people)
             session = Session(
                 sensor, hub=self.hub, metrics=self.metrics, tracker=tracker, calibrator=self.calibrator,
                 queue_size=self.settings.session_queue, recent_frames=self.settings.recent_frames,

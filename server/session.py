@@ -1,19 +1,22 @@
 """One session per sensor: a guarded state machine, a drop-oldest frame queue, a worker thread.
 
-States (``SessionState``)::
+The machine's phases (``Phase``)::
 
-    uncalibrated ──capture──► calibrating ──done──► tracking ◄──person found── lost
-         ▲  └────stored / PUT calibration────────────► │ ──no person────────────► │
-         └──────────── reset (DELETE) ◄──────────────────┴──────────────────────────┘
+    uncalibrated ──capture──► calibrating ──done──► active
+         ▲  └────stored / PUT calibration───────────► │
+         └──────────── reset (DELETE) ◄───────────────┘
 
 ``calibrating`` returns to where it came from when a capture fails. Any other move raises
-``InvalidTransition`` naming the session and both states.
+``InvalidTransition`` naming the session and both phases. While ``active``, whether anyone is
+being tracked is the tracker's to say (``tracker.LiveTracker``: its people rule, its ``lost``):
+the session's ``state`` (``SessionState``, what the REST API, the metrics and the stream report)
+is ``tracking`` or ``lost`` as the tracker decided on its last frame.
 
 Frames come in from the event loop (``submit``) or a source thread; the worker thread steps the
 sensor's ``tracker.LiveTracker`` off the event loop and publishes each ``FrameResult`` to the hub.
 When the tracker falls behind, ``submit`` drops the oldest waiting frame and counts it
-(``server.queues.DropQueue``). ``tracking`` and ``lost`` follow the tracker's lost/found rule; the
-session adds only the thread, the queue, the calibration captures and the outputs.
+(``server.queues.DropQueue``). The session adds only the thread, the queue, the calibration
+captures and the outputs.
 """
 
 from __future__ import annotations
@@ -44,18 +47,27 @@ log = logging.getLogger(__name__)
 STALE_AFTER_S = 2.0  # a sensor that sent frames and then nothing for this long shows "stale": true
 
 
+class Phase(str, Enum):
+    """The session machine's own states."""
+
+    UNCALIBRATED = "uncalibrated"
+    CALIBRATING = "calibrating"
+    ACTIVE = "active"  # calibrated: the tracker runs, and says who is tracked
+
+
 class SessionState(str, Enum):
+    """What a session reports: its phase, with ``active`` told apart by the tracker."""
+
     UNCALIBRATED = "uncalibrated"
     CALIBRATING = "calibrating"
     TRACKING = "tracking"
     LOST = "lost"
 
 
-ALLOWED: dict[SessionState, frozenset[SessionState]] = {
-    SessionState.UNCALIBRATED: frozenset({SessionState.CALIBRATING, SessionState.TRACKING}),
-    SessionState.CALIBRATING: frozenset({SessionState.TRACKING, SessionState.UNCALIBRATED}),
-    SessionState.TRACKING: frozenset({SessionState.LOST, SessionState.CALIBRATING, SessionState.UNCALIBRATED}),
-    SessionState.LOST: frozenset({SessionState.TRACKING, SessionState.CALIBRATING, SessionState.UNCALIBRATED}),
+ALLOWED: dict[Phase, frozenset[Phase]] = {
+    Phase.UNCALIBRATED: frozenset({Phase.CALIBRATING, Phase.ACTIVE}),
+    Phase.CALIBRATING: frozenset({Phase.ACTIVE, Phase.UNCALIBRATED}),
+    Phase.ACTIVE: frozenset({Phase.CALIBRATING, Phase.UNCALIBRATED}),
 }
 
 
@@ -70,17 +82,17 @@ class SessionBusy(RuntimeError):
 class StateMachine:
     """The guarded state of one session; transitions are atomic and checked against ``ALLOWED``."""
 
-    def __init__(self, name: str, state: SessionState = SessionState.UNCALIBRATED) -> None:
+    def __init__(self, name: str, state: Phase = Phase.UNCALIBRATED) -> None:
         self.name = name
         self._state = state
         self._lock = threading.Lock()
         self.changed_at = time.time()
 
     @property
-    def state(self) -> SessionState:
+    def state(self) -> Phase:
         return self._state
 
-    def to(self, new: SessionState, *, expect: SessionState | frozenset[SessionState] | None = None) -> SessionState:
+    def to(self, new: Phase, *, expect: Phase | frozenset[Phase] | None = None) -> Phase:
         """Move to ``new``; return the previous state. ``expect`` guards against a race."""
         with self._lock:
             old = self._state
@@ -166,6 +178,7 @@ class Session:
         self.frames_repaired = 0  # changed at ingest: a timestamp moved forward, points beyond range dropped
         self.frames_processed = 0
         self.poses = 0
+        self.last_people: tuple = ()  # the tracker's people of the last frame (tracker.PersonResult)
         self.created_at = time.time()
         self.last_frame_at: float | None = None
         self.ingest_left_at: float | None = None  # when the last driver disconnected
@@ -175,7 +188,7 @@ class Session:
         self._rate_window: deque[float] = deque(maxlen=40)
         if calibration is not None:
             self.tracker.set_calibration(calibration)
-            self.machine.to(SessionState.TRACKING)
+            self.machine.to(Phase.ACTIVE)
 
     @property
     def frames_dropped(self) -> int:
@@ -199,7 +212,11 @@ class Session:
 
     @property
     def state(self) -> SessionState:
-        return self.machine.state
+        """The phase, ``active`` as the tracker's ``tracking`` or ``lost``."""
+        phase = self.machine.state
+        if phase != Phase.ACTIVE:
+            return SessionState(phase.value)
+        return SessionState.LOST if self.tracker.lost else SessionState.TRACKING
 
     @property
     def calibration(self) -> Calibration | None:
@@ -246,12 +263,12 @@ class Session:
         if self._job is not None and self._job.status in ("capturing", "fitting"):
             raise SessionBusy(f"session {self.sensor!r}: a calibration capture ({self._job.id}) is running")
         self.tracker.set_calibration(calibration)
-        state = self.machine.state
+        phase = self.machine.state
         if calibration is None:
-            if state != SessionState.UNCALIBRATED:
-                self.machine.to(SessionState.UNCALIBRATED)
-        elif state in (SessionState.UNCALIBRATED, SessionState.LOST):
-            self.machine.to(SessionState.TRACKING)
+            if phase != Phase.UNCALIBRATED:
+                self.machine.to(Phase.UNCALIBRATED)
+        elif phase == Phase.UNCALIBRATED:
+            self.machine.to(Phase.ACTIVE)
 
     def start_capture(self, frames: int, *, ground: bool, background: bool,
                       params: dict[str, Any] | None = None) -> CaptureJob:
@@ -268,7 +285,7 @@ class Session:
                 raise SessionBusy(f"session {self.sensor!r}: capture {self._job.id} is already "
                                   f"{self._job.status}")
             job = CaptureJob(self.sensor, frames, ground, background, dict(params or {}))
-            self.machine.to(SessionState.CALIBRATING)
+            self.machine.to(Phase.CALIBRATING)
             self._job = job
             self._last_job = job
         return job
@@ -307,8 +324,8 @@ class Session:
                 return
             self._job = None
             job.status, job.error, job.finished = status, error, time.time()
-            back = SessionState.TRACKING if self.tracker.calibration is not None else SessionState.UNCALIBRATED
-            if self.machine.state == SessionState.CALIBRATING:
+            back = Phase.ACTIVE if self.tracker.calibration is not None else Phase.UNCALIBRATED
+            if self.machine.state == Phase.CALIBRATING:
                 self.machine.to(back)
         job.captured = []  # the frames are fitted: free them
         job.done.set()
@@ -342,10 +359,8 @@ class Session:
         job = self._job
         if job is not None and job.status == "capturing":
             self._feed_job(job, frame.s_points)
-        track = self.machine.state in (SessionState.TRACKING, SessionState.LOST)
+        track = self.machine.state == Phase.ACTIVE
         out = self.tracker.step(frame.s_points, frame.timestamp, estimate=track)
-        if track:
-            self._follow_tracker()
         latency = {"queue": (start - frame.received) * 1e3, **out.latency_ms}
         for arr in (frame.s_points, out.w_points, out.foreground):
             if arr is not None:
@@ -355,29 +370,27 @@ class Session:
             self.poses += 1
             self.metrics.inc("movin_poses_total", self._lab)
         latency["total"] = (time.perf_counter() - frame.received) * 1e3
+        # a frame segmented while calibrating (or before) reports the phase; an active one the tracker's
+        state = out.state if track else SessionState(self.machine.state.value).value
         result = dataclasses.replace(out, sensor=self.sensor, seq=frame.seq, latency_ms=latency,
-                                     state=self.machine.state.value, received=frame.received)
+                                     state=state, received=frame.received)
         self.metrics.inc("movin_frames_processed_total", self._lab)
         for stage, ms in latency.items():
             self.metrics.observe("movin_stage_latency_seconds", labels(sensor=self.sensor, stage=stage), ms / 1e3)
+        self.last_people = result.people
         self.hub.publish(result)
 
-    def _follow_tracker(self) -> None:
-        """``tracking`` <-> ``lost`` as the tracker's lost/found rule decided on this frame."""
-        try:
-            state = self.machine.state
-            if self.tracker.lost and state == SessionState.TRACKING:
-                self.machine.to(SessionState.LOST, expect=SessionState.TRACKING)
-            elif not self.tracker.lost and state == SessionState.LOST:
-                self.machine.to(SessionState.TRACKING, expect=SessionState.LOST)
-        except InvalidTransition:
-            pass  # a calibration change on another thread moved the state meanwhile: it wins
+    def people(self) -> list[dict[str, Any]]:
+        """The people the last frame tracked: id, state and pelvis position (world, m)."""
+        return [{"person": p.person, "state": p.state,
+                 "position": None if p.pose is None else [round(float(v), 4) for v in p.pose.root_position]}
+                for p in self.last_people]
 
     def describe(self) -> dict[str, Any]:
         job = self._last_job
         age = None if self.last_frame_at is None else time.time() - self.last_frame_at
         return {
-            "sensor": self.sensor, "state": self.machine.state.value,
+            "sensor": self.sensor, "state": self.state.value, "people": self.people(),
             "calibrated": self.tracker.calibration is not None, "source": self.source, "profile": self.profile,
             "frames_in": self.frames_in, "frames_processed": self.frames_processed,
             "frames_dropped": self.frames_dropped, "frames_rejected": self.frames_rejected,

@@ -72,6 +72,7 @@ class Settings:
     max_sensors: int = 16  # sessions (each holds a model instance)
     capture_timeout_s: float = 10.0  # a calibration capture fails after this long without frames
     lost_after: int = LOST_AFTER  # frames without a person before the tracker loses them (tracker.live)
+    max_people: int = 4  # people tracked per sensor; more person-sized clusters are counted (tracker.people)
     torch_threads: int = 1  # the server shares its cores with the ingest and fan-out
     smoothing: bool = True  # One Euro pose filter between the model and the IK (model.smoothing)
     body_scale: bool = True  # size the network's body to the person's cloud (model.bodyscale)
@@ -95,6 +96,8 @@ class Settings:
                      "min_free_bytes", "low_space_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings: {name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.max_people <= 64:
+            raise ValueError(f"Settings: max_people must be in 1..64, got {self.max_people}")
         if not self.capture_timeout_s > 0:
             raise ValueError(f"Settings: capture_timeout_s must be > 0, got {self.capture_timeout_s}")
         for name in ("request_timeout_s", "client_timeout_s"):

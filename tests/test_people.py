@@ -222,3 +222,51 @@ def test_the_rule_on_its_own():
     assoc = rule.update(frame(cluster(0.5, 3.0, top=1.2), cluster(0.5, 3.0)))
     assert {p.id: j for p, j in assoc.matches} == {1: 1, 2: 0}
     assert rule.update(frame()).left == () and rule.update(frame()).left == (1, 2)
+
+
+def test_a_session_reports_each_person_and_the_state_the_tracker_decided(calibration):
+    """The server's session: the phase is its own, tracking / lost the tracker's; describe (the
+    REST sensor) lists the people of the last frame."""
+    import threading
+
+    from server.hub import Hub
+    from server.metrics import Metrics
+    from server.session import Phase, Session
+
+    class Collect:
+        def __init__(self):
+            self.results, self.event = [], threading.Event()
+
+        def offer(self, result):
+            self.results.append(result)
+
+    hub, out = Hub(), Collect()
+    hub.subscribe("x", out)
+    tracker = LiveTracker(FakeEstimator(), max_people=4, lost_after=2)
+    session = Session("x", hub=hub, metrics=Metrics(), tracker=tracker, calibrator=None, calibration=calibration)
+    frames = frames_of([lambda k: (-1.0, 3.0), lambda k: (1.0, 3.5)], 2)
+    empty = sy.render(SPEC, T, ROOM, rng=np.random.default_rng(2))[0]
+    try:
+        for k, (points, _) in enumerate(frames):
+            session._process(_ingest(k, points))
+        info = session.describe()
+        assert session.machine.state == Phase.ACTIVE and info["state"] == "tracking"
+        assert [p["person"] for p in info["people"]] == [1, 2]
+        assert info["people"][0]["position"][0] == pytest.approx(-1.0, abs=0.2)
+        assert [len(r.people) for r in out.results] == [2, 2] and out.results[0].events == (("enter", 1),
+                                                                                            ("enter", 2))
+        for k in range(2):
+            session._process(_ingest(2 + k, empty))
+        assert session.describe()["state"] == "lost" and out.results[-1].events == (("leave", 1), ("leave", 2))
+        # the frame they leave on still coasts them
+        assert [(p["person"], p["state"]) for p in session.describe()["people"]] == [(1, "coasting"), (2, "coasting")]
+    finally:
+        session.stop()
+
+
+def _ingest(seq, points):
+    import time
+
+    from server.session import IngestFrame
+
+    return IngestFrame(seq, seq / 20, points, time.perf_counter())

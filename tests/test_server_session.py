@@ -16,7 +16,7 @@ from server_doubles import FakeEstimator
 from calibration.segment import PeopleSegmentation, Segmentation
 from server.hub import Hub
 from server.metrics import Metrics, labels
-from server.session import InvalidTransition, Session, SessionBusy, SessionState, StateMachine
+from server.session import InvalidTransition, Phase, Session, SessionBusy, SessionState, StateMachine
 from tracker import LiveTracker
 
 S = SessionState
@@ -24,18 +24,16 @@ S = SessionState
 
 def test_allowed_transitions_follow_the_documented_cycle():
     m = StateMachine("x")
-    assert m.state == S.UNCALIBRATED
-    m.to(S.CALIBRATING)
-    m.to(S.TRACKING)
-    m.to(S.LOST)
-    m.to(S.TRACKING)
-    m.to(S.CALIBRATING)
-    m.to(S.TRACKING)
-    m.to(S.UNCALIBRATED)
-    m.to(S.TRACKING)  # a stored or PUT calibration
+    assert m.state == Phase.UNCALIBRATED
+    m.to(Phase.CALIBRATING)
+    m.to(Phase.ACTIVE)
+    m.to(Phase.CALIBRATING)
+    m.to(Phase.ACTIVE)
+    m.to(Phase.UNCALIBRATED)
+    m.to(Phase.ACTIVE)  # a stored or PUT calibration
 
 
-@pytest.mark.parametrize("path", [(S.LOST,), (S.CALIBRATING, S.LOST), (S.TRACKING, S.TRACKING)])
+@pytest.mark.parametrize("path", [(Phase.ACTIVE, Phase.ACTIVE), (Phase.CALIBRATING, Phase.CALIBRATING)])
 def test_bad_transition_raises_naming_both_states(path):
     m = StateMachine("lidar7")
     with pytest.raises(InvalidTransition) as err:
@@ -46,9 +44,9 @@ def test_bad_transition_raises_naming_both_states(path):
 
 
 def test_expect_guards_against_a_race():
-    m = StateMachine("x", S.TRACKING)
+    m = StateMachine("x", Phase.ACTIVE)
     with pytest.raises(InvalidTransition, match="expected state"):
-        m.to(S.TRACKING, expect=S.LOST)
+        m.to(Phase.UNCALIBRATED, expect=Phase.CALIBRATING)
 
 
 class _Scene:
