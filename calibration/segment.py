@@ -595,7 +595,8 @@ class Segmenter:
         the cluster each grew from.
 
         Clusters of a person's size are people; each prior claims those whose box holds its
-        prediction, else the nearest within its gate (``max_jump`` a frame since seen).
+        prediction, else the nearest within its gate (``max_jump`` a frame since seen), but never
+        one it is predicted behind (``_behind``: hidden by it, not part of it).
         Fragments (an arm cut off by self-occlusion) within ``merge_gap`` of a person's box join
         it while the whole keeps a person's size, unless different priors claim them. A cluster
         that two priors claim (two people touching) is split between them (``_split_by_priors``);
@@ -624,13 +625,15 @@ class Segmenter:
         claims: dict[int, list[int]] = {}
         for j, prior in enumerate(priors):
             at = np.asarray(prior.centroid, dtype=np.float64)
+            # a person predicted in a cluster's shadow (behind it from the sensor) is hidden by it, not in it
+            open_ = [k for k in sized if not self._behind(at, los[k], his[k])]
             # every cluster whose box holds the prediction (people touching make one), else the nearest
-            inside = [k for k in sized if (los[k][[0, 2]] - CLAIM_PAD <= at).all() and (at <= his[k][[0, 2]]
+            inside = [k for k in open_ if (los[k][[0, 2]] - CLAIM_PAD <= at).all() and (at <= his[k][[0, 2]]
                                                                                       + CLAIM_PAD).all()]
-            if not inside:
-                distance = np.linalg.norm(centroids[sized] - at, axis=1)
+            if not inside and open_:
+                distance = np.linalg.norm(centroids[open_] - at, axis=1)
                 i = int(np.argmin(distance))
-                inside = [sized[i]] if distance[i] <= c.max_jump * (1 + prior.unseen) else []
+                inside = [open_[i]] if distance[i] <= c.max_jump * (1 + prior.unseen) else []
             for k in inside:
                 claims.setdefault(k, []).append(j)
         # people: [lo, hi, [cluster indices], [prior indices]]; the claimed ones first, then by size
@@ -678,6 +681,20 @@ class Segmenter:
                 out.extend((part, -1) for part in self._split_by_heads(g_points, person))
         out = [(self._without_strays(part, voxel, reps), prior) for part, prior in out]
         return [(part, prior) for part, prior in out if len(part)]
+
+    def _behind(self, at: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Is world (x, z) ``at`` in the shadow of the box ``lo``..``hi`` (3,): farther from the
+        sensor than its farthest corner, within the azimuths of its corners?"""
+        sensor = self._t[[0, 2]].astype(np.float64)
+        corners = np.array([[lo[0], lo[2]], [lo[0], hi[2]], [hi[0], lo[2]], [hi[0], hi[2]]]) - sensor  # (4, 2)
+        d = at - sensor
+        reach = float(np.hypot(*d))
+        if reach <= float(np.hypot(corners[:, 0], corners[:, 1]).max()) or reach < 1e-6:
+            return False
+        # the corners' azimuths relative to the prediction's: inside when they lie on both sides
+        side = corners[:, 0] * d[1] - corners[:, 1] * d[0]
+        ahead = corners @ d > 0
+        return bool(ahead.all() and side.min() <= 0.0 <= side.max())
 
     def _split_by_priors(self, g_points: np.ndarray, person: np.ndarray, priors: list[Prior],
                          claimed: list[int]) -> list[tuple[np.ndarray, int]]:

@@ -10,8 +10,8 @@ bodies, so a performer behind another is hidden by them ray by ray.
 Layouts (metres, (x, z) from start to end over the take):
 
 - ``cross``: two walk diagonally across the room and pass each other half a metre apart in
-  depth, the far one hidden behind the near one in the middle of the take; a third walks across
-  behind both;
+  depth, the far one hidden behind the near one in the middle of the take; a third walks towards
+  the sensor on their left;
 - ``behind``: one walks across at 2.8 m, the other the opposite way at 4.5 m, hidden in the
   middle; a third at 5.5 m;
 - ``meet``: they walk towards each other and stop 0.6 m apart (pelvis to pelvis), then stay; a
@@ -39,7 +39,7 @@ from sim.session import PERFORMER_REACH, Rig, load_motion, place_sensor
 
 LAYOUTS: dict[str, tuple[tuple[tuple[float, float], tuple[float, float], float], ...]] = {
     # ((x0, z0), (x1, z1), the fraction of the take the walk lasts; then they stand)
-    "cross": (((-1.6, 2.6), (1.6, 4.0), 1.0), ((1.6, 3.1), (-1.6, 4.5), 1.0), ((1.8, 5.6), (-1.8, 5.6), 1.0)),
+    "cross": (((-1.6, 2.6), (1.6, 4.0), 1.0), ((1.6, 3.1), (-1.6, 4.5), 1.0), ((-2.2, 5.0), (-2.0, 2.8), 1.0)),
     "behind": (((-1.5, 2.8), (1.5, 2.8), 1.0), ((1.5, 4.5), (-1.5, 4.5), 1.0), ((-1.2, 5.5), (1.2, 5.5), 1.0)),
     "meet": (((-1.8, 3.5), (-0.3, 3.5), 0.6), ((1.8, 3.5), (0.3, 3.5), 0.6), ((0.0, 5.5), (0.0, 4.1), 0.6)),
 }

@@ -73,27 +73,30 @@ def test_segmentation_is_a_pure_step(calibration):
 
 
 def test_two_people_crossing_keep_their_ids_through_the_one_hidden_behind(calibration):
-    """A walks left to right at 3 m; B right to left at 4.5 m, behind A in the middle frames: B
-    coasts while hidden, is found again as B, and no id is ever given to anyone else."""
-    n = 30
+    """A walks left to right at 2 m; B slowly right to left at 4.5 m, behind A in the middle frames: B
+    coasts while hidden (longer than lost_after: hidden misses do not count), is found again as B,
+    and no id is ever given to anyone else."""
+    n = 50
 
     def a(k):
-        return -1.5 + 3.0 * k / (n - 1), 3.0
+        return -1.2 + 2.4 * k / (n - 1), 2.0
 
     def b(k):
-        return 1.5 - 3.0 * k / (n - 1), 4.5
+        return 0.5 - 1.0 * k / (n - 1), 4.5
 
-    tracker = LiveTracker(FakeEstimator(), calibration=calibration, max_people=2, lost_after=8)
+    tracker = LiveTracker(FakeEstimator(), calibration=calibration, max_people=2)  # lost_after 3
     owners: dict[int, set[int]] = {0: set(), 1: set()}
-    coasted = 0
+    coasted = run = 0
     for k, (points, places) in enumerate(frames_of([a, b], n)):
         result = tracker.step(points, k / 20)
         for i, pid in ids_near(result, places).items():
             owners[i].add(pid)
-        coasted += any(p.state == "coasting" for p in result.people)
+        coasting = [p.person for p in result.people if p.state == "coasting"]
+        run = run + 1 if coasting else 0
+        coasted = max(coasted, run)
         assert {p.person for p in result.people} <= {1, 2}, k
     assert owners[0] and owners[1] and len(owners[0]) == 1 and len(owners[1]) == 1 and owners[0] != owners[1]
-    assert coasted >= 1  # B was hidden for a while
+    assert coasted > tracker.lost_after  # B was hidden longer than the rule would coast someone in view
     assert set(tracker.people) == {1, 2}
 
 

@@ -18,7 +18,8 @@ The rule for losing and finding a person (``lost_after``, the only one): through
 ``lost_after`` frames in a row without them the person coasts (their estimator steps with no valid
 points, so a one- or two-frame segmentation dropout keeps the stream and the history's timing
 intact); the ``lost_after``-th miss still coasts, then the person leaves and their pipeline is
-free (the next person starts afresh). The sensor is ``lost`` after ``lost_after`` frames in a row
+free (the next person starts afresh); a person hidden behind another coasts longer
+(``tracker.people``). The sensor is ``lost`` after ``lost_after`` frames in a row
 with no one found. ``reset`` forgets everyone: after it, a person gets the poses a fresh tracker
 gives.
 
@@ -207,6 +208,9 @@ class LiveTracker:
         self._rule_reset = False
         self.rule.reset()
         self.rule.max_jump = float(self._config("max_jump", self.rule.max_jump))
+        calibration = self._current[0]
+        T = getattr(calibration, "T_world_sensor", None)
+        self.rule.sensor_xz = np.zeros(2) if T is None else np.asarray(T, dtype=np.float64)[[0, 2], 3]
         self._pipes.clear()
         self.misses, self.lost = 0, False
 

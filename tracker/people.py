@@ -13,7 +13,10 @@ and which candidate is theirs:
   a candidate the segmenter split from a cluster by this person's prior is theirs at half cost;
 - **coasting and loss**: a person not found coasts (their pose pipeline steps with no points)
   through ``lost_after - 1`` misses; the ``lost_after``-th still coasts, then they leave
-  (``("leave", id)``) and their pipeline is free for someone else;
+  (``("leave", id)``) and their pipeline is free for someone else. A miss while hidden behind
+  someone found in the same frame (the prediction in their shadow from the sensor: farther, and
+  within ``HIDE_WIDTH`` of the line of sight through them) does not count towards ``lost_after``:
+  the person coasts through being passed in front of, up to ``max_hidden`` frames in a row;
 - **new people**: a candidate no one claims is a new person, with the next id (``("enter", id)``),
   while fewer than ``max_people`` are followed; beyond that it is counted (``extra``), not followed.
 
@@ -33,6 +36,8 @@ from scipy.optimize import linear_sum_assignment
 from calibration.segment import PeopleSegmentation, PersonCluster, Prior
 
 SIZE_WEIGHT = 0.5  # m of cost per m of height difference
+HIDE_WIDTH = 0.7  # m: a person found this near the line of sight to someone farther hides them
+MAX_HIDDEN = 40  # frames (2 s at 20 Hz) a person hidden behind another coasts at most
 VELOCITY_ALPHA = 0.5  # weight of the newest frame's motion in the smoothed velocity
 MAX_SPEED = 0.3  # m a frame (6 m/s at 20 Hz): a faster apparent motion is a segmentation jump, not walking
 
@@ -51,6 +56,7 @@ class Person:
     top: float  # m, their highest return when last found
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) m a frame
     misses: int = 0  # frames in a row not found
+    exposed_misses: int = 0  # of those, the frames they were not hidden behind someone found
     frames: int = 0  # frames found
     s_wedge: np.ndarray | None = None
     wedge_budget: int = 0
@@ -76,7 +82,7 @@ class Person:
                 self.velocity = np.zeros(2)
         self.centroid, self.top = xz, cluster.top
         self.s_wedge, self.wedge_budget = cluster.s_wedge, cluster.wedge_budget
-        self.misses = 0
+        self.misses = self.exposed_misses = 0
         self.frames += 1
 
 
@@ -99,7 +105,8 @@ class Association:
 class PeopleRule:
     """The identities of one sensor's people (see the module docstring)."""
 
-    def __init__(self, *, lost_after: int, max_people: int = 1, max_jump: float = 0.8) -> None:
+    def __init__(self, *, lost_after: int, max_people: int = 1, max_jump: float = 0.8,
+                 max_hidden: int = MAX_HIDDEN) -> None:
         if isinstance(lost_after, bool) or not isinstance(lost_after, int) or lost_after < 1:
             raise ValueError(f"lost_after must be an integer >= 1, got {lost_after!r}")
         if isinstance(max_people, bool) or not isinstance(max_people, int) or not 1 <= max_people <= 64:
@@ -107,6 +114,8 @@ class PeopleRule:
         self.lost_after = lost_after
         self.max_people = max_people
         self.max_jump = float(max_jump)
+        self.max_hidden = int(max_hidden)
+        self.sensor_xz = np.zeros(2)  # the sensor's world x, z (the apex of the shadows)
         self.reset()
 
     def reset(self) -> None:
@@ -137,6 +146,7 @@ class PeopleRule:
                 rows, cols = linear_sum_assignment(np.where(finite, cost, 1e6))
                 taken = {int(i): int(j) for i, j in zip(rows, cols) if finite[i, j]}
         matches, left, kept = [], [], []
+        front = [np.asarray(clusters[j].centroid, dtype=np.float64)[[0, 2]] for j in taken.values()]
         for i, person in enumerate(self.people):
             if i in taken:
                 person.found(clusters[taken[i]])
@@ -144,8 +154,10 @@ class PeopleRule:
                 kept.append(person)
                 continue
             person.misses += 1
+            if not self._hidden(person.predicted(), front):
+                person.exposed_misses += 1
             matches.append((person, -1))  # the lost_after-th miss still coasts
-            if person.misses >= self.lost_after:
+            if person.exposed_misses >= self.lost_after or person.misses >= max(self.max_hidden, self.lost_after):
                 left.append(person.id)
             else:
                 kept.append(person)
@@ -165,3 +177,17 @@ class PeopleRule:
             entered.append(person.id)
         self.people = kept
         return Association(tuple(matches), tuple(entered), tuple(left), extra)
+
+    def _hidden(self, at: np.ndarray, front: list[np.ndarray]) -> bool:
+        """Is world (x, z) ``at`` in the shadow of one of the people found at ``front``?"""
+        sight = at - self.sensor_xz
+        reach = float(np.linalg.norm(sight))
+        if reach < 1e-6:
+            return False
+        u = sight / reach
+        for q in front:
+            rel = q - self.sensor_xz
+            along = float(rel @ u)
+            if 0.0 < along < reach and abs(float(rel[0] * u[1] - rel[1] * u[0])) <= HIDE_WIDTH:
+                return True
+        return False
