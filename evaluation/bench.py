@@ -85,6 +85,9 @@ def cmd_bench(argv: list[str]) -> int:
                     help="also time the 60 Hz upsampler (tracker.upsample) on the tracker's poses, every method")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
                     help="simulated sensor profile (sim.profiles; default mlx); --rate defaults to its rate")
+    ap.add_argument("--people", type=int, default=1, choices=(1, 2, 3),
+                    help="performers in the room (sim.people: the bundled walk, dance and wave clips crossing); "
+                         "above 1 the same take with the first performer alone is timed too")
     args = ap.parse_args(argv)
     from sim.profiles import get_profile
 
@@ -103,9 +106,17 @@ def cmd_bench(argv: list[str]) -> int:
     from sim.session_file import SessionFile
     from tracker import build_tracker
 
-    motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
-    session = SessionFile(simulate_session(motion, seed=7, empty_frames=10, body="original", distance=args.distance,
-                                           profile=profile))
+    if args.people > 1:
+        from sim.people import PeopleRig, people_session_arrays
+
+        names = [demo_clip_path(n) for n in ("walk", "dance", "wave")[: args.people]]
+        session = SessionFile(people_session_arrays(PeopleRig(names, seed=7, empty_frames=10, profile=profile.name)))
+        alone = SessionFile(people_session_arrays(PeopleRig(names, seed=7, empty_frames=10, profile=profile.name,
+                                                            only=0))).frames()[10:]
+    else:
+        motion = read_bvh(demo_clip_path(), fps=profile.rate_hz)
+        session = SessionFile(simulate_session(motion, seed=7, empty_frames=10, body="original",
+                                               distance=args.distance, profile=profile))
     frames = session.frames()
     if profile.name == "mlx":
         calibration = calibrate_empty_room(frames[:10])
@@ -118,13 +129,15 @@ def cmd_bench(argv: list[str]) -> int:
     reps = [clip[i % len(clip)] for i in range(args.frames + WARM_UP)]
     stamps = np.arange(len(reps)) / profile.rate_hz  # the sensor's clock, for the model's history
 
-    def timed(rate_hz: float) -> tuple[int, int, dict]:
+    def timed(rate_hz: float, frames=reps, people: int = args.people) -> tuple[int, int, dict]:
         tracker = build_tracker(est, calibration=calibration,  # a fresh start, as a new session
-                                smoothing=SmoothingConfig(rate_hz=profile.rate_hz))
-        results = list(tracker.run(reps, stamps, rate_hz=rate_hz))[WARM_UP:]
+                                smoothing=SmoothingConfig(rate_hz=profile.rate_hz), max_people=people)
+        results = list(tracker.run(frames, stamps, rate_hz=rate_hz))[WARM_UP:]
         n_person, stages = stage_percentiles(results)
+        counts.append(float(np.mean([len(r.people) for r in results])))
         return len(results), n_person, stages
 
+    counts: list[float] = []
     n, n_person, stages = timed(0.0)
     if args.upsample:
         tracker = build_tracker(est, calibration=calibration, smoothing=SmoothingConfig(rate_hz=profile.rate_hz))
@@ -138,6 +151,12 @@ def cmd_bench(argv: list[str]) -> int:
         "returns_per_frame": round(float(np.mean([len(f) for f in clip])), 1),
         "stages_ms": stages,
     }
+    if args.people > 1:
+        # the whole frame with everyone against the first performer alone, interleaved runs apart
+        _, _, one = timed(0.0, [alone[i % len(alone)] for i in range(args.frames + WARM_UP)], 1)
+        report["people"] = {"performers": args.people, "people_per_frame": round(counts[0], 2),
+                            "alone_stages_ms": one,
+                            "whole_frame_p50_ratio": round(stages["whole_frame"]["p50"] / one["whole_frame"]["p50"], 2)}
     if args.upsample:
         report["upsample_ms"] = upsample_costs(poses[WARM_UP:])
     if args.rate > 0:

@@ -135,6 +135,44 @@ def evaluate_clip(clip: Path, estimators: dict, *, seed: int, max_frames: int = 
     return run_rows(prepare_clip(clip, seed=seed, max_frames=max_frames, body=body, profile=profile), estimators)
 
 
+def _evaluate_people(args) -> int:
+    """``movin evaluate --people N``: one take of N performers (``evaluation.people``)."""
+    from evaluation.people import evaluate_people, format_people
+    from model.runtime import PoseEstimator
+    from tracker import build_tracker
+
+    clips = [Path(p) for p in args.bvh] if args.bvh else _split_clips(args.motion, args.split, args.side)
+    if len(clips) < args.people:
+        print(f"evaluate: --people {args.people} needs {args.people} clips, got {len(clips)}", file=sys.stderr)
+        return 2
+    body = resolve_body(args.body, args.split, bool(args.bvh))
+    est = PoseEstimator.from_checkpoint(args.checkpoint)
+
+    def factory(calibration, max_people):
+        from model.smoothing import SmoothingConfig
+
+        smoothing = False if args.no_smoothing else SmoothingConfig(rate_hz=get_rate(args.sensor))
+        return build_tracker(est, smoothing=smoothing, calibration=calibration, max_people=max_people)
+
+    takes: list = list(clips[: args.people])
+    if args.max_frames:
+        from model.bvh import read_bvh
+
+        rate = get_rate(args.sensor)
+        takes = [read_bvh(c, fps=rate).slice(0, int(round(args.max_frames * rate / 20.0))) for c in takes]
+    result = evaluate_people(takes, factory, layout=args.layout, seed=args.seed, profile=args.sensor, body=body)
+    print(format_people(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def get_rate(profile: str) -> float:
+    from sim.profiles import get_profile
+
+    return get_profile(profile).rate_hz
+
+
 def performer_lengths(method: str, session, segs, seed: int) -> np.ndarray:
     """Calibrated bone lengths (J,) of the session's performer: "apose" fits the body model to an
     A-pose frame of the same (mesh) body (`sim.performer_fit`); "first-second" reads the stature
@@ -201,10 +239,18 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--plot", help="per-joint error plot (PNG)")
     ap.add_argument("--sensor", default="mlx", metavar="PROFILE",
                     help="simulated sensor profile (sim.profiles; default mlx), at its own rate")
+    ap.add_argument("--people", type=int, choices=(2, 3), default=None,
+                    help="several performers at once (sim.people): the first 2 or 3 clips (--bvh, else the "
+                         "split's) on --layout, tracked together and each alone; per-person MJPE, identity "
+                         "switches, missed frames, false people (evaluation.people)")
+    ap.add_argument("--layout", default="cross", choices=("cross", "behind", "meet"),
+                    help="with --people: the performers' paths (sim.people; default cross)")
     args = ap.parse_args(argv)
     from sim.profiles import get_profile
 
     profile = get_profile(args.sensor)
+    if args.people:
+        return _evaluate_people(args)
     from model.metrics import MetricAccumulator, format_table, plot_per_joint
     from model.runtime import PoseEstimator
 

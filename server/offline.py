@@ -105,6 +105,52 @@ def source_calibration(src: FrameSource, calibration_path: str | Path | None):
     return calibrate_session(src.frames[: src.empty_frames], src.session)  # any scan pattern (sim.profiles)
 
 
+def _pose_json(pose: PoseFrame) -> dict:
+    return {"root_position": pose.root_position.tolist(), "rotations": pose.rotations.tolist(),
+            "offsets": pose.offsets.tolist(), "contacts": pose.contacts.tolist(),
+            "positions": pose.positions.tolist()}
+
+
+def person_poses(results: list[FrameResult]) -> dict[int, tuple[int, list[PoseFrame | None]]]:
+    """{person id: (index of their first frame, their pose in each frame from it to their last)}."""
+    frames: dict[int, dict[int, PoseFrame]] = {}
+    for k, r in enumerate(results):
+        for p in r.people:
+            if p.pose is not None:
+                frames.setdefault(p.person, {})[k] = p.pose
+    out = {}
+    for person, poses in sorted(frames.items()):
+        first, last = min(poses), max(poses)
+        out[person] = (first, [poses.get(k) for k in range(first, last + 1)])
+    return out
+
+
+def _write_people(args, src: FrameSource, results: list[FrameResult]) -> int:
+    """``--max-people N``: one BVH per person (``OUT.p<id>.bvh``), the JSON's people per frame."""
+    from model.bvh import write_bvh
+
+    steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
+    fps = round(float(1.0 / np.median(steps)), 2) if len(steps) and np.median(steps) > 0 else 20.0
+    people = person_poses(results)
+    if not people:
+        raise SystemExit("movin infer: no frame had a person in view: nothing to write")
+    out = Path(args.out)
+    for person, (first, poses) in people.items():
+        motion, _ = poses_to_motion(poses, fps=fps)
+        path = out.with_name(f"{out.stem}.p{person}{out.suffix}")
+        write_bvh(path, motion)
+        print(f"infer: person {person}: {motion.n_frames} frames from input frame {src.empty_frames + first} "
+              f"-> {path}")
+    if args.json:
+        Path(args.json).write_text(json.dumps([
+            {"frame": src.empty_frames + k, "timestamp": r.timestamp,
+             "people": [{"person": p.person, "state": p.state, **_pose_json(p.pose)}
+                        for p in r.people if p.pose is not None]}
+            for k, r in enumerate(results)
+        ]))
+    return 0
+
+
 # ---- the tracker, frame by frame ------------------------------------------------------------
 
 
@@ -159,6 +205,9 @@ def cmd_infer(argv: list[str]) -> int:
     ap.add_argument("--lost-after", type=int, default=LOST_AFTER,
                     help="frames without a person before it counts as lost, as the server's lost_after")
     ap.add_argument("--json", help="also write the per-frame poses as JSON here")
+    ap.add_argument("--max-people", type=int, default=1, metavar="N",
+                    help="track up to N people (default 1: one pose per frame, as before); N > 1: -o OUT.bvh "
+                         "writes OUT.p<id>.bvh per person, --json a list of people per frame")
     ap.add_argument("--rate", type=float, default=None, metavar="HZ",
                     help="write the display-rate stream instead (60: the poses a ?rate=60 client gets, "
                     "upsampled causally by tracker.upsample, from the first pose)")
@@ -166,6 +215,8 @@ def cmd_infer(argv: list[str]) -> int:
     from model.bvh import write_bvh
     from model.runtime import PoseEstimator
 
+    if not 1 <= args.max_people <= 64:
+        raise SystemExit(f"movin infer: --max-people must be in 1..64, got {args.max_people}")
     src = load_source(args.input)
     if args.empty_frames is not None:
         if not 0 <= args.empty_frames < len(src.frames):
@@ -174,8 +225,12 @@ def cmd_infer(argv: list[str]) -> int:
     calibration = source_calibration(src, args.calibration)
     est = PoseEstimator.from_checkpoint(args.checkpoint, z=args.z)
     tracker = build_tracker(est, ik=not args.no_ik, smoothing=not args.no_smoothing, lost_after=args.lost_after,
-                            body_scale=not args.no_body_scale)
+                            body_scale=not args.no_body_scale, max_people=args.max_people)
     results = infer(src, calibration, tracker)
+    if args.max_people > 1:
+        if args.rate is not None:
+            raise SystemExit("movin infer: --rate is for one person (--max-people 1)")
+        return _write_people(args, src, results)
     steps = np.diff(np.asarray(src.timestamps, dtype=np.float64))
     # the sensor's rate, to 0.01 Hz: a device clock's microsecond jitter (or epoch timestamps' float64
     # rounding) must not change the BVH's frame time

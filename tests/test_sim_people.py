@@ -72,3 +72,29 @@ def test_simulate_cli_with_two_clips_writes_one_gt_per_performer(tmp_path, capsy
     assert not np.allclose(g1.skeleton.offsets, g2.skeleton.offsets)
     assert cmd_simulate([walk, wave, wave, walk, "-o", str(tmp_path / "x.npz")]) == 2
     assert "at most 3" in capsys.readouterr().err
+
+
+def test_infer_with_max_people_writes_each_person(tmp_path, clips):
+    """`movin infer --max-people 2` on a two-performer session: one BVH per person from their first
+    pose to their last, the JSON's people per frame; every pose near its performer's pelvis."""
+    import json
+
+    from server.offline import cmd_infer
+
+    rig = PeopleRig([c.slice(0, 30) for c in clips], layout="meet", empty_frames=10, seed=3, room="floor")
+    session = people_session_arrays(rig)
+    path = SessionFile(session).save(tmp_path / "two.npz")
+    out = tmp_path / "out.bvh"
+    assert cmd_infer([str(path), "-o", str(out), "--max-people", "2", "--json", str(tmp_path / "p.json")]) == 0
+    assert sorted(p.name for p in tmp_path.glob("out.p*.bvh")) == ["out.p1.bvh", "out.p2.bvh"]
+    frames = json.loads((tmp_path / "p.json").read_text())
+    assert len(frames) == 30 and [f["frame"] for f in frames] == list(range(10, 40))
+    gt = session["people_gt_root_positions"][:, 10:]  # (2, F, 3) the performers' pelvis, clip world
+    for k, f in enumerate(frames):
+        assert sorted(p["person"] for p in f["people"]) == [1, 2]
+        assert set(f["people"][0]) == {"person", "state", "root_position", "rotations", "offsets", "contacts",
+                                       "positions"}
+        # the calibrated world is the clip's moved and turned: the people's distance apart is the same
+        a, b = (np.asarray(p["root_position"])[[0, 2]] for p in f["people"])
+        assert np.linalg.norm(a - b) == pytest.approx(np.linalg.norm(gt[0, k, [0, 2]] - gt[1, k, [0, 2]]), abs=0.3)
+    assert read_bvh(tmp_path / "out.p1.bvh").n_frames == 30
