@@ -65,7 +65,15 @@ def untrained_checkpoint(folder: Path) -> Path:
     return path
 
 
-def sim_frames(n_clip: int = 150) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def sim_frames(n_clip: int = 150, people: int = 1) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    if people > 1:  # several performers crossing (sim.people): the bundled walk, dance and wave
+        from sim.assets import demo_clip_path
+        from sim.people import PeopleRig, people_session_arrays
+        from sim.session_file import SessionFile
+
+        clips = [demo_clip_path(n) for n in ("walk", "dance", "wave")[:people]]
+        frames = SessionFile(people_session_arrays(PeopleRig(clips, empty_frames=EMPTY, seed=7))).frames()
+        return [f.copy() for f in frames[:EMPTY]], [f.copy() for f in frames[EMPTY:EMPTY + n_clip]]
     from sim.live import VirtualLidar
 
     lidar = VirtualLidar(None, empty_frames=EMPTY, loop=True)
@@ -273,12 +281,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=float, default=3.0)
     p.add_argument("--format", choices=["json", "binary"], default="json")
     p.add_argument("--out", default=str(ROOT / "runs" / "bench_server.json"))
+    p.add_argument("--people", type=int, default=1, choices=(1, 2, 3),
+                   help="performers in the room (sim.people; the server tracks up to max_people, default 4)")
+    p.add_argument("--port", type=int, default=0, help="the server's port (default: a free one)")
     args = p.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="movin-bench-"))
     checkpoint = str(untrained_checkpoint(work)) if args.untrained else args.checkpoint
-    empty, people = sim_frames()
-    srv = Server(checkpoint, str(work / "data"), free_port(), work / "server.log")
+    empty, people = sim_frames(people=args.people)
+    srv = Server(checkpoint, str(work / "data"), args.port or free_port(), work / "server.log")
     results = []
     load_before = os.getloadavg()
     try:
