@@ -55,6 +55,8 @@ HEAD_DIP = 0.15  # m
 FEET_GAP = 0.4  # m above the floor: below this, between two people, there is no one's leg
 CLAIM_PAD = 0.1  # m: a prior claims the clusters whose box, grown by this, holds its prediction
 
+GATE_GROWTH = 0.25  # of max_jump, per frame a person was not seen (follow_gate)
+
 # A frame this many times max_returns or larger is taken to come in ray order (see _in_wedge); a
 # smaller one (a Mid-360's 20,000 returns, in firing order) has every return tested for the wedge.
 ORDERED_ABOVE = 4
@@ -260,6 +262,12 @@ class PeopleSegmentation:
                    seg.examined)
 
 
+def follow_gate(max_jump: float, unseen: int) -> float:
+    """How far (m) from its predicted place a person not seen for ``unseen`` frames may be found:
+    ``max_jump``, and a quarter of it more each frame unseen (their prediction already walks on)."""
+    return max_jump * (1.0 + GATE_GROWTH * unseen)
+
+
 def sample_points(g_points: np.ndarray, n_points: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """The network's fixed input from one person's world points (P, 3): (sampled (n_points, 3),
     valid (n_points,)); a random subset (``rng``) above ``n_points``, zero padding below."""
@@ -440,8 +448,20 @@ class Segmenter:
             fines = [self._in_wedge(s_points, k, p.s_wedge, s_look, p.wedge_budget if thin else c.roi_returns)
                      for p in wedges]
             fine = fines[0] if len(fines) == 1 else np.unique(np.concatenate(fines))
-            return (np.concatenate([look, fine]), *self._candidates(np.concatenate([s_look, s_points[fine]])), True,
-                    len(look))
+            world_points, ok, candidate = self._candidates(np.concatenate([s_look, s_points[fine]]))
+            look = np.concatenate([look, fine])
+            # someone new, outside the wedges: the stride's candidates there seed their gaps, as on a
+            # frame that follows no one (the thinned stride alone leaves too few returns on them)
+            seeds = np.flatnonzero(candidate[: len(s_look)])
+            if c.roi_returns > 0 and len(seeds):
+                outside = np.ones(len(seeds), dtype=bool)
+                for p in wedges:
+                    outside &= ~in_wedge(s_look[seeds], p.s_wedge)
+                extra = _gaps(seeds[outside], k, n, c.roi_returns) if outside.any() else seeds[:0]
+                if len(extra):
+                    parts = zip((look, world_points, ok, candidate), (extra, *self._candidates(s_points[extra])))
+                    look, world_points, ok, candidate = (np.concatenate(pair) for pair in parts)
+            return look, world_points, ok, candidate, True, len(s_look)
         look, s_look = np.arange(0, n, k), s_points[::k]
         world_points, ok, candidate = self._candidates(s_look)
         if c.roi_returns > 0 and candidate.any():
@@ -595,7 +615,7 @@ class Segmenter:
         the cluster each grew from.
 
         Clusters of a person's size are people; each prior claims those whose box holds its
-        prediction, else the nearest within its gate (``max_jump`` a frame since seen), but never
+        prediction, else the nearest within its gate (``follow_gate``), but never
         one it is predicted behind (``_behind``: hidden by it, not part of it).
         Fragments (an arm cut off by self-occlusion) within ``merge_gap`` of a person's box join
         it while the whole keeps a person's size, unless different priors claim them. A cluster
@@ -633,7 +653,7 @@ class Segmenter:
             if not inside and open_:
                 distance = np.linalg.norm(centroids[open_] - at, axis=1)
                 i = int(np.argmin(distance))
-                inside = [open_[i]] if distance[i] <= c.max_jump * (1 + prior.unseen) else []
+                inside = [open_[i]] if distance[i] <= follow_gate(c.max_jump, prior.unseen) else []
             for k in inside:
                 claims.setdefault(k, []).append(j)
         # people: [lo, hi, [cluster indices], [prior indices]]; the claimed ones first, then by size

@@ -21,7 +21,9 @@ passes, both deterministic and spatially even:
    wedge, and the clustering's cost grows with the person's returns, not the network's 256. A
    360-degree sensor spends nearly all its rays on the room: a QT128 at k = 10 leaves 15-40
    returns on a person, the wedge gives back most of the rest. While following, the stride
-   itself thins to ``follow_returns`` (it only watches the rest of the room for someone new).
+   itself thins to ``follow_returns`` (it only watches the rest of the room for someone new), each
+   person followed has their own wedge, and the stride's candidates outside every wedge seed their
+   gaps (at most ``roi_returns``), so someone new is found as on a frame that follows no one.
    On the frame a person is found with fewer than the network's 256 points, its own wedge's
    returns nearer than the room, above the floor and inside its box (grown by ``roi_pad``) join
    it.

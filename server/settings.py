@@ -42,7 +42,7 @@ class Settings:
     checkpoint: str | None = None  # None: the shipped weights
     data_dir: Path = dataclasses.field(default_factory=default_data_dir)
     token: str | None = None  # MOVIN_TOKEN: required by ingest, calibration writes, recordings
-    vmc: str | None = None  # "HOST:PORT" for the VMC/OSC output (server.vmc)
+    vmc: str | None = None  # "HOST:PORT[,HOST:PORT2,...]" for the VMC/OSC output, one a person (server.vmc)
     vmc_rate: int = 20  # 20: one VMC frame per sensor frame; 60: the display-rate stream (server.display)
     # Ingest limits.
     max_message_bytes: int = 4 * 1024 * 1024  # one WebSocket message; larger closes with 1009
@@ -111,7 +111,8 @@ class Settings:
         if self.token is not None and not self.token:
             raise ValueError("Settings: token is set but empty (unset MOVIN_TOKEN to disable auth)")
         if self.vmc is not None:
-            parse_host_port(self.vmc, default_port=39539)
+            for target in self.vmc.split(","):  # one destination a person, in order
+                parse_host_port(target.strip(), default_port=39539)
         for origin in (self.allowed_origins or "").split(","):
             origin = origin.strip()
             if origin and origin != "*" and not re.fullmatch(r"(https?://[^/\s]+|null)/?", origin):

@@ -17,6 +17,10 @@ quaternion (x, y, z, w) -> (x, -y, -z, w) (``to_unity``, the only place the serv
 A frame is split over as many bundles as it takes to keep every datagram under
 ``MAX_DATAGRAM`` bytes (two for the 21 bones).
 
+Several people: ``movin serve --vmc HOST:PORT,HOST:PORT2,...`` sends the first person of each
+frame (the lowest id tracked) to the first destination, the second to the second, and so on
+(``VmcSender(person=k)``); one destination gets the first person, as with one person.
+
 ``VmcSender.offer`` runs on the pipeline thread: it only puts the newest pose into a one-slot
 mailbox (``server.queues.DropQueue(1)``: an older pose not yet sent is replaced and counted in
 ``dropped``); encoding and
@@ -201,15 +205,18 @@ class VmcSender:
     """
 
     def __init__(self, host: str, port: int = DEFAULT_PORT, *, sensor: str | None = None,
-                 ok_type: str = "f", limit: int = MAX_DATAGRAM, switch_after: float = 1.0) -> None:
+                 ok_type: str = "f", limit: int = MAX_DATAGRAM, switch_after: float = 1.0, person: int = 0) -> None:
         if not (1 <= int(port) <= 65535):
             raise ValueError(f"VMC: port must be 1..65535, got {port!r}")
+        if isinstance(person, bool) or not isinstance(person, int) or person < 0:
+            raise ValueError(f"VMC: person must be an index >= 0 (0: the first person), got {person!r}")
+        self.person = person  # which of the frame's people (by id) this destination gets
         self.host, self.port, self.sensor = host, int(port), sensor
         self.encoder = VmcEncoder(limit=limit, ok_type=ok_type)
         self.switch_after = switch_after
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
-        self._mailbox: DropQueue[FrameResult] = DropQueue(1)
+        self._mailbox: DropQueue[tuple[FrameResult, PoseFrame]] = DropQueue(1)
         self._following: str | None = sensor
         self._last_seen = 0.0
         self._t0 = time.perf_counter()
@@ -229,8 +236,15 @@ class VmcSender:
 
     # --- hub side (pipeline thread) -------------------------------------------------------------
 
+    def _pose_of(self, result: FrameResult) -> PoseFrame | None:
+        if self.person == 0 or not result.people:
+            return result.pose if self.person == 0 else None
+        posed = [p.pose for p in result.people if p.pose is not None]
+        return posed[self.person] if self.person < len(posed) else None
+
     def offer(self, result: FrameResult) -> None:
-        if result.pose is None or self._mailbox.closed:
+        pose = self._pose_of(result)
+        if pose is None or self._mailbox.closed:
             return
         now = time.perf_counter()
         if self.sensor is None and result.sensor != self._following:
@@ -238,7 +252,7 @@ class VmcSender:
                 return
             self._following = result.sensor
         self._last_seen = now
-        self._mailbox.put(result)
+        self._mailbox.put((result, pose))
 
     # --- life cycle ------------------------------------------------------------------------------
 
@@ -269,11 +283,12 @@ class VmcSender:
 
     def _run(self) -> None:
         while True:
-            result = self._mailbox.get()
-            if result is None or self._mailbox.closed:  # closed: what is left is not sent
+            item = self._mailbox.get()
+            if item is None or self._mailbox.closed:  # closed: what is left is not sent
                 return
+            result, pose = item
             try:
-                datagrams = self.encoder.encode(result.pose, time.perf_counter() - self._t0)
+                datagrams = self.encoder.encode(pose, time.perf_counter() - self._t0)
             except Exception:  # noqa: BLE001 - a bad pose must not kill the sender
                 self.errors += 1
                 log.exception("vmc: could not encode %s seq %d", result.sensor, result.seq)
@@ -291,16 +306,16 @@ class VmcSender:
 
 
 def start_vmc(hub: Hub, target: str, *, sensor: str | None = None, ok_type: str = "f",
-              display: DisplayStreams | None = None) -> VmcSender:
+              display: DisplayStreams | None = None, person: int = 0) -> VmcSender:
     """``movin serve --vmc HOST:PORT``: a started sender subscribed to ``hub`` (or, ``--vmc-rate
-    60``, to the display-rate streams)."""
+    60``, to the display-rate streams), for the frame's ``person``-th person (0: the first)."""
     from server.settings import parse_host_port
 
     host, port = parse_host_port(target, default_port=DEFAULT_PORT)
-    return VmcSender(host, port, sensor=sensor, ok_type=ok_type).start(hub, display)
+    return VmcSender(host, port, sensor=sensor, ok_type=ok_type, person=person).start(hub, display)
 
 
-def install(app: Any, hub: Hub, settings: Any) -> VmcSender | None:
+def install(app: Any, hub: Hub, settings: Any) -> VmcSender | _Senders | None:
     """App hook: when ``settings.vmc`` is set, start a sender; it is kept as ``app.state.vmc``."""
     target = getattr(settings, "vmc", None)
     if not target:
@@ -310,6 +325,20 @@ def install(app: Any, hub: Hub, settings: Any) -> VmcSender | None:
         display = getattr(getattr(app.state, "movin", None), "display", None)
         if display is None:
             raise RuntimeError("vmc_rate 60 needs the server's display-rate streams (server.display)")
-    sender = start_vmc(hub, target, display=display)
-    app.state.vmc = sender
-    return sender
+    targets = [t.strip() for t in target.split(",") if t.strip()]
+    if display is not None and len(targets) > 1:
+        raise RuntimeError("vmc_rate 60 streams the first person only: give one VMC destination")
+    senders = [start_vmc(hub, t, display=display, person=i) for i, t in enumerate(targets)]
+    app.state.vmc = senders[0]
+    app.state.vmc_people = senders  # one a person, in the order of the destinations
+    if len(senders) == 1:
+        return senders[0]
+    return _Senders(senders)
+
+
+class _Senders(list):
+    """Every person's sender, closed together at shutdown."""
+
+    def close(self) -> None:
+        for sender in self:
+            sender.close()

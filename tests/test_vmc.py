@@ -232,7 +232,7 @@ def test_offer_never_blocks_while_the_sender_is_stuck():
     offers.join(10)
     assert not offers.is_alive(), "offer() waited for the stuck sender"
     assert sender.dropped == 198 and sender.sent_frames == 0
-    assert sender._mailbox.get(timeout=0).seq == 199  # the newest waits
+    assert sender._mailbox.get(timeout=0)[0].seq == 199  # the newest waits
     stuck.release.set()
     sender.close()
 
@@ -243,7 +243,7 @@ def test_follows_one_sensor_at_a_time():
     empty = np.zeros((0, 3), np.float32)
     sender.offer(FrameResult("a", 0, 0.0, empty, None, None, pose, {}, "tracking"))
     sender.offer(FrameResult("b", 0, 0.0, empty, None, None, pose, {}, "tracking"))
-    assert sender._mailbox.get(timeout=0).sensor == "a" and sender.dropped == 0
+    assert sender._mailbox.get(timeout=0)[0].sensor == "a" and sender.dropped == 0
     sender.close()
 
 
@@ -301,3 +301,50 @@ def test_server_with_vmc_setting_streams_to_a_receiver(tmp_path):
             numeric = tags[2:] if address.endswith("/Pos") else tags[1:]
             assert set(numeric) == {"f"}, (address, tags)
     assert sender.sent_frames > 0 and sender.errors == 0
+
+
+def test_each_person_to_their_own_destination():
+    """`--vmc A,B`: the frame's first person (lowest id) to A, the second to B; B gets nothing
+    while one person is tracked."""
+    from tracker import PersonResult
+
+    received: dict[int, list] = {0: [], 1: []}
+    servers, senders = [], []
+    for i in (0, 1):
+        disp = osc_dispatcher.Dispatcher()
+        disp.map("/VMC/Ext/Bone/Pos", lambda addr, name, *vals, i=i: received[i].append(vals[:3])
+                 if name == "Hips" else None)
+        srv = RawOscServer(("127.0.0.1", 0), disp)
+        threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+        servers.append(srv)
+        senders.append(VmcSender("127.0.0.1", srv.server_address[1], person=i).start())
+    tpose = random_rotations(np.random.default_rng(1), 0.0)
+    a, b = make_pose(tpose, hips=(-1.0, 0.9, 3.0)), make_pose(tpose, hips=(1.0, 0.9, 3.0))
+    empty = np.zeros((0, 3), np.float32)
+    two = FrameResult("demo", 0, 0.0, empty, None, None, a, {}, "tracking",
+                      people=(PersonResult(1, "tracking", a), PersonResult(2, "tracking", b)))
+    one = FrameResult("demo", 1, 0.05, empty, None, None, b, {}, "tracking", people=(PersonResult(2, "tracking", b),))
+    try:
+        for s in senders:
+            s.offer(two)
+        deadline = time.monotonic() + 10
+        while (not received[0] or not received[1]) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for s in senders:
+            s.offer(one)
+        deadline = time.monotonic() + 10
+        while senders[0].sent_frames < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        for s in senders:
+            s.close()
+        for srv in servers:
+            srv.shutdown()
+            srv.server_close()
+    # Unity space mirrors x: person 1 at world x = -1 arrives at +1, person 2 at -1
+    assert received[0][0][0] == pytest.approx(-a.root_position[0], abs=1e-5)
+    assert received[1][0][0] == pytest.approx(-b.root_position[0], abs=1e-5)
+    assert a.root_position[0] < 0 < b.root_position[0]
+    assert senders[0].sent_frames == 2 and senders[1].sent_frames == 1  # one person: the second gets nothing
+    with pytest.raises(ValueError, match="person"):
+        VmcSender("127.0.0.1", 9000, person=-1)

@@ -5,8 +5,9 @@
 and which candidate is theirs:
 
 - **prediction**: each person's centroid (world x, z) moves on at their smoothed velocity; a
-  person not found for m frames is looked for at m + 1 frames of that motion, within a gate of
-  ``max_jump`` x (m + 1) metres (the segmenter's own gate: ``SegmentConfig.max_jump``);
+  person not found for m frames is looked for at m + 1 frames of that motion, within
+  ``calibration.segment.follow_gate`` (``SegmentConfig.max_jump``, growing by a quarter a frame
+  unseen: the segmenter's gate too);
 - **association**: one candidate per person and one person per candidate, at the least total
   cost (``scipy.optimize.linear_sum_assignment``), the cost of a pair the distance from the
   prediction plus ``SIZE_WEIGHT`` times the difference of heights (a child beside an adult);
@@ -33,7 +34,7 @@ from enum import Enum
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from calibration.segment import PeopleSegmentation, PersonCluster, Prior
+from calibration.segment import PeopleSegmentation, PersonCluster, Prior, follow_gate
 
 SIZE_WEIGHT = 0.5  # m of cost per m of height difference
 HIDE_WIDTH = 0.7  # m: a person found this near the line of sight to someone farther hides them
@@ -134,7 +135,7 @@ class PeopleRule:
         if self.people and clusters:
             cost = np.full((len(self.people), len(clusters)), np.inf)
             for i, person in enumerate(self.people):
-                pred, gate = person.predicted(), self.max_jump * (person.misses + 1)
+                pred, gate = person.predicted(), follow_gate(self.max_jump, person.misses)
                 for j, cluster in enumerate(clusters):
                     d = float(np.linalg.norm(np.asarray(cluster.centroid)[[0, 2]] - pred))
                     if d > gate:
