@@ -98,3 +98,21 @@ def test_infer_with_max_people_writes_each_person(tmp_path, clips):
         a, b = (np.asarray(p["root_position"])[[0, 2]] for p in f["people"])
         assert np.linalg.norm(a - b) == pytest.approx(np.linalg.norm(gt[0, k, [0, 2]] - gt[1, k, [0, 2]]), abs=0.3)
     assert read_bvh(tmp_path / "out.p1.bvh").n_frames == 30
+
+
+def test_evaluate_people_scores_each_performer(clips):
+    """evaluation.people on a short crossing take with the non-learned baseline: each performer
+    keeps one id, is tracked in every visible frame, and has an MJPE beside their MJPE alone."""
+    from evaluation.people import evaluate_people, format_people
+    from model.baseline import PointFitBaseline
+    from tracker import build_tracker
+
+    def factory(calibration, max_people):
+        return build_tracker(PointFitBaseline(), body_scale=False, calibration=calibration, max_people=max_people)
+
+    result = evaluate_people([c.slice(0, 24) for c in clips], factory, layout="behind", seed=1)
+    assert result["identity_switches"] == 0 and result["false_people"] == 0
+    for p in result["performers"]:
+        assert p["visible_frames"] > 0 and p["tracked_pct"] == 100.0 and len(p["ids"]) == 1
+        assert np.isfinite(p["mjpe_cm"]) and np.isfinite(p["mjpe_alone_cm"])
+    assert "performer 2" in format_people(result)
