@@ -249,17 +249,22 @@ class PeopleSegmentation:
         return mask
 
     @classmethod
-    def of(cls, seg: Segmentation) -> PeopleSegmentation:
-        """A one-person ``Segmentation`` as candidates (its sample kept): zero or one person."""
+    def of(cls, seg) -> PeopleSegmentation:
+        """A one-person ``Segmentation`` (or anything with its ``sampled``, ``valid``, ``found``
+        and ``reason``) as candidates, its sample kept: zero or one person."""
         people: tuple[PersonCluster, ...] = ()
         if seg.found:
             g = np.asarray(seg.sampled)[np.asarray(seg.valid, dtype=bool)]
-            centroid = seg.centroid if seg.centroid is not None else (g.mean(axis=0) if len(g) else np.zeros(3))
+            centroid = getattr(seg, "centroid", None)
+            if centroid is None:
+                centroid = g.mean(axis=0) if len(g) else np.zeros(3)
             lo, hi = (g.min(axis=0), g.max(axis=0)) if len(g) else (np.zeros(3), np.zeros(3))
             people = (PersonCluster(np.zeros(0, np.int64), g, np.asarray(centroid, dtype=np.float64), lo, hi,
                                     sampled=seg.sampled, valid=seg.valid),)
-        return cls(seg.world_points, people, len(seg.foreground), seg.reason, seg.n_invalid, seg.n_candidates,
-                   seg.examined)
+        foreground = getattr(seg, "foreground", None)
+        return cls(getattr(seg, "world_points", np.zeros((0, 3), np.float32)), people,
+                   0 if foreground is None else len(foreground), str(seg.reason), getattr(seg, "n_invalid", 0),
+                   getattr(seg, "n_candidates", 0), getattr(seg, "examined", None))
 
 
 def follow_gate(max_jump: float, unseen: int) -> float:
