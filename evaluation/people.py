@@ -21,6 +21,8 @@ alone), and scores, per performer:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -117,7 +119,9 @@ def evaluate_people(clips: list, tracker_factory, *, layout: str = "cross", seed
             if p.person not in paired:
                 false_runs.setdefault(p.person, []).append(k)
 
-    out = {"layout": layout, "profile": profile, "frames": F, "rate_hz": rate, "performers": []}
+    names = [getattr(c, "name", None) or (Path(c).name if isinstance(c, str | Path) else f"clip {i + 1}")
+             for i, c in enumerate(clips)]
+    out = {"layout": layout, "profile": profile, "frames": F, "rate_hz": rate, "clips": names, "performers": []}
     for i in range(n):
         alone_results, Ra, ta = track_session(alone[i], tracker_factory, 1)
         gt = {key: np.asarray(together[f"people_gt_{key}"])[i, E:] for key in ("joint_positions", "rotations",
@@ -174,7 +178,8 @@ def _longest_run(frames: list[int]) -> int:
 
 
 def format_people(result: dict) -> str:
-    lines = [f"{len(result['performers'])} performers, layout {result['layout']}, {result['profile']}, "
+    clips = ", ".join(map(str, result.get("clips", [])))
+    lines = [f"{len(result['performers'])} performers ({clips}), layout {result['layout']}, {result['profile']}, "
              f"{result['frames']} frames at {result['rate_hz']:g} Hz: identity switches {result['identity_switches']}, "
              f"false people {result['false_people']} (longest {result['false_longest_frames']} frames, "
              f"{result['false_longest_s']:.2f} s)"]
