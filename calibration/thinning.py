@@ -17,11 +17,13 @@ passes, both deterministic and spatially even:
    direction (half-space tests, one dot product a plane and a return, no trigonometry). Every
    k2-th of them go through the same steps as the stride's: at most ``roi_returns``, and after
    the first frame only as many as should give about ``person_returns`` of the person's
-   (``Segmenter._next_wedge_budget``): a near person can fill much of the wedge, and the
-   clustering's cost grows with the person's returns, not the network's 256. A 360-degree
-   sensor spends nearly all its rays on the room, so its stride leaves few returns on a person;
-   the wedge gives back most of the rest. While following, the stride
-   itself thins to ``follow_returns`` (it only watches the rest of the room for someone new).
+   (``Segmenter._next_wedge_budget``): a near person can fill much of the
+   wedge, and the clustering's cost grows with the person's returns, not the network's 256. A
+   360-degree sensor spends nearly all its rays on the room, so its stride leaves few returns on
+   a person; the wedge gives back most of the rest. While following, the stride
+   itself thins to ``follow_returns`` (it only watches the rest of the room for someone new), each
+   person followed has their own wedge, and the stride's candidates outside every wedge seed their
+   gaps (at most ``roi_returns``), so someone new is found as on a frame that follows no one.
    On the frame a person is found with fewer than the network's 256 points, its own wedge's
    returns nearer than the room, above the floor and inside its box (grown by ``roi_pad``) join
    it.

@@ -37,7 +37,7 @@ class Settings:
     checkpoint: str | None = None  # None: the shipped weights
     data_dir: Path = dataclasses.field(default_factory=default_data_dir)
     token: str | None = None  # MOVIN_TOKEN: required by ingest, calibration writes, recordings
-    vmc: str | None = None  # "HOST:PORT" for the VMC/OSC output (server.vmc)
+    vmc: str | None = None  # "HOST:PORT[,HOST:PORT2,...]" for the VMC/OSC output, one a person (server.vmc)
     vmc_rate: int = 20  # 20: one VMC frame per sensor frame; 60: the display-rate stream (server.display)
     # Ingest limits.
     max_message_bytes: int = 4 * 1024 * 1024  # one WebSocket message; larger closes with 1009
@@ -67,6 +67,7 @@ class Settings:
     max_sensors: int = 16  # sessions (each holds a model instance)
     capture_timeout_s: float = 10.0  # a calibration capture fails after this long without frames
     lost_after: int = LOST_AFTER  # frames without a person before the tracker loses them (tracker.live)
+    max_people: int = 4  # people tracked per sensor; more person-sized clusters are counted (tracker.people)
     torch_threads: int = 1  # the server shares its cores with the ingest and fan-out
     smoothing: bool = True  # One Euro pose filter between the model and the IK (model.smoothing)
     body_scale: bool = True  # size the network's body to the person's cloud (model.bodyscale)
@@ -90,6 +91,8 @@ class Settings:
                      "min_free_bytes", "low_space_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings: {name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.max_people <= 64:
+            raise ValueError(f"Settings: max_people must be in 1..64, got {self.max_people}")
         if not self.capture_timeout_s > 0:
             raise ValueError(f"Settings: capture_timeout_s must be > 0, got {self.capture_timeout_s}")
         for name in ("request_timeout_s", "client_timeout_s"):
@@ -103,7 +106,8 @@ class Settings:
         if self.token is not None and not self.token:
             raise ValueError("Settings: token is set but empty (unset MOVIN_TOKEN to disable auth)")
         if self.vmc is not None:
-            parse_host_port(self.vmc, default_port=39539)
+            for target in self.vmc.split(","):  # one destination a person, in order
+                parse_host_port(target.strip(), default_port=39539)
         for origin in (self.allowed_origins or "").split(","):
             origin = origin.strip()
             if origin and origin != "*" and not re.fullmatch(r"(https?://[^/\s]+|null)/?", origin):
