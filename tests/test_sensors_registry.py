@@ -96,7 +96,7 @@ def test_replay_source_plays_a_session_file(tmp_path):
     with pytest.raises(SourceError, match=r"missing keys \['frame_offsets'\] \(not a session file\)"):
         open_source(f"replay:{tmp_path / 'bad.npz'}")
     (tmp_path / "r.mcap").write_bytes(b"")
-    with pytest.raises(SourceError, match=r"replay:.*r\.mcap: .*not an MCAP file|r\.mcap"):
+    with pytest.raises(SourceError, match=r"replay:.*r\.mcap: recording .*r\.mcap' is empty"):
         open_source(f"replay:{tmp_path / 'r.mcap'}")
     with pytest.raises(SourceError, match=r"expected replay:SESSION.npz or replay:RECORDING.mcap"):
         open_source(f"replay:{tmp_path / 'r.txt'}")
