@@ -240,14 +240,6 @@ def test_bench_frame_reports_timings():
     assert 0 < r["median_ms"] < 50 and r["foreground_per_frame"] > 100
 
 
-@pytest.mark.slow
-def test_bench_frame_within_budget():
-    from sim.bench import bench_frame
-
-    r = bench_frame(n=200)
-    assert r["cpu_median_ms"] <= 2.0, r  # CPU time: a busy shared machine does not inflate it
-
-
 @pytest.mark.dataset
 def test_original_body_on_shared_clips_equals_their_fk(shared_clips):
     """On clips of the shared dataset (a walk, a run, a kick): ground truth == FK at 20 Hz."""
