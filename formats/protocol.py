@@ -45,7 +45,17 @@ POSE_FIXED = struct.Struct("<IdHH")  # seq, timestamp s, joint count J, latency 
 MSG_SKELETON = 1
 MSG_POSE = 2
 MSG_POSE_STAMPED = 3  # a pose with its rate, forecast flags and server times (``?rate=`` streams)
-MESSAGE_TYPES = {MSG_SKELETON: "skeleton", MSG_POSE: "pose", MSG_POSE_STAMPED: "pose (stamped)"}
+MSG_ENTER = 4  # version 2: a person entered (their id and bone offsets)
+MSG_LEAVE = 5  # version 2: a person left
+MESSAGE_TYPES = {MSG_SKELETON: "skeleton", MSG_POSE: "pose", MSG_POSE_STAMPED: "pose (stamped)",
+                 MSG_ENTER: "enter", MSG_LEAVE: "leave"}
+# Version 2 of the pose stream (``/ws/pose/{sensor}?v=2``): every person's poses. Ingest stays version 1.
+PEOPLE_VERSION = 2
+POSE_VERSIONS = (PROTOCOL_VERSION, PEOPLE_VERSION)
+PERSON = struct.Struct("<IB")  # version 2 pose prefix: person id, state (PERSON_STATES index)
+PERSON_STATES = ("tracking", "coasting")
+EVENT = struct.Struct("<IdI")  # version 2 enter/leave: seq, timestamp s, person id
+MAX_PERSON_ID = 2**32 - 1
 # rate, flags (bit 0 predicted, bit 1 corrected), source seq, source timestamp, horizon ms, and the
 # server's wall-clock seconds: source frame received, its pose ready, this message made
 STAMP = struct.Struct("<fBIdfddd")
@@ -408,12 +418,34 @@ def encode_binary(message: Mapping[str, Any]) -> bytes:
                              float(message["source_timestamp"]), float(message["horizon_ms"]),
                              *(float(times[k]) for k in SERVER_TIMES)) + _encode_pose_payload(message)
         msg_type = MSG_POSE_STAMPED
+    elif kind == "pose" and "person" in message:
+        payload = PERSON.pack(int(message["person"]), PERSON_STATES.index(message["state"])) + \
+            _encode_pose_payload(message)
+        msg_type = MSG_POSE
     elif kind == "pose":
         payload = _encode_pose_payload(message)
         msg_type = MSG_POSE
+    elif kind == "enter":
+        offsets = np.asarray(message["offsets"], dtype="<f4")
+        payload = EVENT.pack(int(message["seq"]), float(message["timestamp"]), int(message["person"])) + \
+            struct.pack("<H", offsets.shape[0]) + offsets.reshape(-1).tobytes()
+        msg_type = MSG_ENTER
+    elif kind == "leave":
+        payload = EVENT.pack(int(message["seq"]), float(message["timestamp"]), int(message["person"]))
+        msg_type = MSG_LEAVE
     else:
-        raise ProtocolError(f"cannot encode message type {kind!r} (expected 'skeleton' or 'pose')")
-    return MESSAGE_HEADER.pack(POSE_MAGIC, PROTOCOL_VERSION, msg_type, 0, len(payload)) + payload
+        raise ProtocolError(f"cannot encode message type {kind!r} (expected 'skeleton', 'pose', 'enter' or 'leave')")
+    return MESSAGE_HEADER.pack(POSE_MAGIC, message_version(message), msg_type, 0, len(payload)) + payload
+
+
+def message_version(message: Mapping[str, Any]) -> int:
+    """The stream version a message belongs to: 2 for a person's pose, an event, a version-2
+    skeleton; 1 for everything a version-1 client receives."""
+    kind = message.get("type")
+    if kind in ("enter", "leave") or (kind == "pose" and "person" in message) or \
+            (kind == "skeleton" and message.get("protocol") == PEOPLE_VERSION):
+        return PEOPLE_VERSION
+    return PROTOCOL_VERSION
 
 
 def _encode_pose_payload(message: Mapping[str, Any]) -> bytes:
@@ -468,10 +500,10 @@ def _decode_one(view: memoryview, at: int) -> tuple[dict, int]:
     if available < MESSAGE_HEADER.size:
         raise ProtocolError(f"truncated header: {available} bytes, a MOVP header needs {MESSAGE_HEADER.size}")
     _, version, msg_type, flags, length = MESSAGE_HEADER.unpack_from(view, at)
-    if version != PROTOCOL_VERSION:
-        raise ProtocolError(f"unsupported version {version} (this decoder speaks {PROTOCOL_VERSION})")
+    if version not in POSE_VERSIONS:
+        raise ProtocolError(f"unsupported version {version} (this decoder speaks {', '.join(map(str, POSE_VERSIONS))})")
     if flags != 0:
-        raise ProtocolError(f"nonzero flags 0x{flags:02x} (version {PROTOCOL_VERSION} defines none)")
+        raise ProtocolError(f"nonzero flags 0x{flags:02x} (version {version} defines none)")
     start = at + MESSAGE_HEADER.size
     if len(view) - start < length:
         raise ProtocolError(f"payload length says {length} bytes but {len(view) - start} remain")
@@ -481,8 +513,22 @@ def _decode_one(view: memoryview, at: int) -> tuple[dict, int]:
             message = json.loads(bytes(payload).decode("utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ProtocolError(f"skeleton payload is not UTF-8 JSON: {e}") from None
+    elif msg_type == MSG_POSE and version == PEOPLE_VERSION:
+        if len(payload) < PERSON.size:
+            raise ProtocolError(f"version 2 pose payload of {len(payload)} bytes is shorter than its "
+                                f"{PERSON.size}-byte person prefix")
+        person, state = PERSON.unpack_from(payload)
+        if state >= len(PERSON_STATES):
+            raise ProtocolError(f"unknown person state {state} (known: {list(PERSON_STATES)})")
+        message = {**_decode_pose_payload(payload[PERSON.size:]), "person": person, "state": PERSON_STATES[state]}
     elif msg_type == MSG_POSE:
         message = _decode_pose_payload(payload)
+    elif msg_type in (MSG_ENTER, MSG_LEAVE):
+        if version != PEOPLE_VERSION:
+            raise ProtocolError(f"message type {msg_type} ({MESSAGE_TYPES[msg_type]}) needs version 2, got {version}")
+        message = _decode_event(payload, msg_type)
+    elif msg_type == MSG_POSE_STAMPED and version == PEOPLE_VERSION:
+        raise ProtocolError("version 2 has no stamped poses (type 3)")
     elif msg_type == MSG_POSE_STAMPED:
         if len(payload) < STAMP.size:
             raise ProtocolError(f"stamped pose payload of {len(payload)} bytes is shorter than its "
@@ -539,3 +585,56 @@ def _decode_pose_payload(payload: memoryview) -> dict:
         "contacts": _canonical(floats[rot_end + 3 * n_joints :]),
         "latency_ms": latency,
     }
+
+
+def _decode_event(payload: memoryview, msg_type: int) -> dict:
+    kind = MESSAGE_TYPES[msg_type]
+    if len(payload) < EVENT.size:
+        raise ProtocolError(f"{kind} payload of {len(payload)} bytes is shorter than {EVENT.size}")
+    seq, timestamp, person = EVENT.unpack_from(payload)
+    message: dict[str, Any] = {"type": kind, "seq": seq, "timestamp": timestamp, "person": person}
+    at = EVENT.size
+    if msg_type == MSG_ENTER:
+        if len(payload) < at + 2:
+            raise ProtocolError(f"enter payload of {len(payload)} bytes has no joint count")
+        (n_joints,) = struct.unpack_from("<H", payload, at)
+        if not 1 <= n_joints <= MAX_JOINTS:
+            raise ProtocolError(f"enter joint count {n_joints} outside 1..{MAX_JOINTS}")
+        at += 2
+        if len(payload) - at != 12 * n_joints:
+            raise ProtocolError(f"enter with {n_joints} joints needs {at + 12 * n_joints} payload bytes, "
+                                f"got {len(payload)}")
+        floats = np.frombuffer(payload, dtype="<f4", count=3 * n_joints, offset=at)
+        message["offsets"] = _canonical(floats.reshape(n_joints, 3))
+        at += 12 * n_joints
+    if at != len(payload):
+        raise ProtocolError(f"{len(payload) - at} unexpected bytes at the end of a {kind} payload")
+    return message
+
+
+def person_pose_message(pose: Mapping[str, Any], person: int, state: str) -> dict:
+    """Version 2: ``pose`` (a ``pose_message``) as person ``person``'s, ``state`` tracking or coasting."""
+    if isinstance(person, bool) or not isinstance(person, (int, np.integer)) or not 1 <= int(person) <= MAX_PERSON_ID:
+        raise ProtocolError(f"person id must be an integer in 1..2**32-1, got {person!r}")
+    if state not in PERSON_STATES:
+        raise ProtocolError(f"person state must be one of {list(PERSON_STATES)}, got {state!r}")
+    return {**pose, "person": int(person), "state": state}
+
+
+def event_message(kind: str, seq: int, timestamp: float, person: int, offsets: np.ndarray | None = None) -> dict:
+    """Version 2: ``enter`` (with the person's bone offsets (J, 3), metres) or ``leave``."""
+    if kind not in ("enter", "leave"):
+        raise ProtocolError(f"event must be 'enter' or 'leave', got {kind!r}")
+    if not (isinstance(seq, (int, np.integer)) and 0 <= int(seq) < 2**32):
+        raise ProtocolError(f"seq must be an integer in 0..2**32-1, got {seq!r}")
+    if not math.isfinite(float(timestamp)):
+        raise ProtocolError(f"timestamp must be a finite number, got {timestamp!r}")
+    if isinstance(person, bool) or not isinstance(person, (int, np.integer)) or not 1 <= int(person) <= MAX_PERSON_ID:
+        raise ProtocolError(f"person id must be an integer in 1..2**32-1, got {person!r}")
+    message: dict[str, Any] = {"type": kind, "seq": int(seq), "timestamp": float(timestamp), "person": int(person)}
+    if kind == "enter":
+        off = np.asarray(offsets)
+        if off.ndim != 2 or off.shape[1] != 3 or not 1 <= off.shape[0] <= MAX_JOINTS:
+            raise ProtocolError(f"enter offsets must have shape (J, 3), got {off.shape}")
+        message["offsets"] = f32_values(off, off.shape, "offsets")
+    return message

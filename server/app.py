@@ -676,8 +676,9 @@ def _websockets(app: FastAPI, server: Server) -> None:
             return
         try:
             rate = stream.parse_rate(websocket.query_params.get("rate"))
+            version = stream.parse_version(websocket.query_params.get("v"), rate)
         except ValueError as e:
             await ingest.send_error(websocket, str(e))
             await websocket.close(code=1008)
             return
-        await stream.run_pose_stream(websocket, server, sensor, fmt, rate)
+        await stream.run_pose_stream(websocket, server, sensor, fmt, rate, version)

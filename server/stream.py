@@ -19,6 +19,11 @@ A pose is encoded once per format however many clients receive it (``EncodeCache
 
 Frames without a pose (no person in view, sensor not calibrated) send nothing; ``seq`` gaps tell a
 client how many frames it did not get.
+
+``?v=2`` (``parse_version``) asks for version 2 of the stream: every person's poses, each pose
+message with its ``person`` id and ``state``, and ``enter`` / ``leave`` events, the enter carrying
+the person's bone offsets (``people_messages``). A client that does not ask gets version 1: the
+first person's poses, byte for byte as before.
 """
 
 from __future__ import annotations
@@ -32,7 +37,17 @@ from typing import Any
 
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from formats.protocol import encode_binary, encode_json, encode_stamped_binary, pose_message, stamped_pose_message
+from formats.protocol import (
+    PEOPLE_VERSION,
+    POSE_VERSIONS,
+    encode_binary,
+    encode_json,
+    encode_stamped_binary,
+    event_message,
+    person_pose_message,
+    pose_message,
+    stamped_pose_message,
+)
 from server.display import RATES, DisplayPose, wall_times
 from server.hub import AsyncQueueSubscriber, FrameResult
 from server.limits import ClientStalled, close_stalled, send_within
@@ -55,6 +70,46 @@ def parse_rate(value: str | None) -> int | None:
     if rate not in RATES:
         raise ValueError(f"query parameter 'rate': {value[:20]!r} is not one of {list(RATES)}")
     return rate
+
+
+def parse_version(value: str | None, rate: int | None) -> int:
+    """The ``v`` query parameter: 1 (absent) or 2; version 2 has no ``rate`` streams yet."""
+    if value is None:
+        return 1
+    if value not in {str(v) for v in POSE_VERSIONS}:
+        raise ValueError(f"query parameter 'v': {value[:20]!r} is not one of {list(POSE_VERSIONS)}")
+    version = int(value)
+    if version == PEOPLE_VERSION and rate is not None:
+        raise ValueError("query parameter 'v': version 2 has no 'rate' stream yet (leave out rate)")
+    return version
+
+
+def people_messages(result: FrameResult, known: set[int], rest_offsets: Any) -> list[dict]:
+    """A frame's version-2 messages for one client: an ``enter`` for each person the client has not
+    been told of (the frame's enter events, and everyone already in view when it connects), each
+    person's pose (lowest id first), then the frame's ``leave`` events. ``known`` (the ids the
+    client knows) is updated. ``rest_offsets`` stand in for a person who enters without a pose."""
+    poses = {p.person: p for p in result.people if p.pose is not None}
+    out: list[dict] = []
+    entering = [pid for kind, pid in result.events if kind == "enter"]
+    entering += [pid for pid in sorted(poses) if pid not in entering]
+    for pid in entering:
+        if pid in known:
+            continue
+        person = poses.get(pid)
+        offsets = person.pose.offsets if person is not None else rest_offsets
+        out.append(event_message("enter", result.seq, result.timestamp, pid, offsets))
+        known.add(pid)
+    for pid in sorted(poses):
+        pose = poses[pid].pose
+        base = pose_message(result.seq, result.timestamp, pose.wire_root, pose.rotations, pose.offsets,
+                            pose.contacts, result.latency_ms)
+        out.append(person_pose_message(base, pid, poses[pid].state))
+    for kind, pid in result.events:
+        if kind == "leave" and pid in known:
+            out.append(event_message("leave", result.seq, result.timestamp, pid))
+            known.discard(pid)
+    return out
 
 
 def result_message(result: FrameResult) -> dict:
@@ -141,8 +196,13 @@ class EncodeCache:
         return payload
 
 
-async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str, rate: int | None = None) -> None:
-    """Serve one accepted pose client until it disconnects (``rate``: None, 20 or 60, ``parse_rate``)."""
+async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str, rate: int | None = None,
+                          version: int = 1) -> None:
+    """Serve one accepted pose client until it disconnects (``rate``: None, 20 or 60, ``parse_rate``;
+    ``version`` 1 or 2, ``parse_version``)."""
+    if version == PEOPLE_VERSION:
+        await _run_people_stream(websocket, server, sensor, fmt)
+        return
     loop = asyncio.get_running_loop()
     lab = labels(sensor=sensor)
     sent_lab = labels(sensor=sensor, stage="sent")  # ingest receipt to the pose handed to this socket
@@ -177,6 +237,41 @@ async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: s
             server.display.unsubscribe(key)
         else:
             server.hub.unsubscribe(handle)
+        reader.cancel()
+        server.client_closed(sensor, "pose")
+
+
+async def _run_people_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str) -> None:
+    """Version 2: the skeleton (``"protocol": 2``), then each frame's ``people_messages``."""
+    loop = asyncio.get_running_loop()
+    lab = labels(sensor=sensor)
+    sent_lab = labels(sensor=sensor, stage="sent")
+    sub = AsyncQueueSubscriber(loop, maxsize=server.settings.client_queue,
+                               accept=lambda r: bool(r.people) or bool(r.events),
+                               on_drop=lambda: server.metrics.inc("movin_client_frames_dropped_total", lab))
+    skeleton = {**server.hub.skeleton_message(), "protocol": PEOPLE_VERSION}
+    await _send(websocket, encode(skeleton, fmt))
+    rest = skeleton["offsets"]
+    known: set[int] = set()
+    handle = server.hub.subscribe(sensor, sub)
+    server.client_opened(sensor, "pose")
+    reader = asyncio.ensure_future(_drain_incoming(websocket, sub, server, sensor))
+    try:
+        while True:
+            result = await sub.get()
+            if result is None:
+                break
+            for message in people_messages(result, known, rest):
+                await send_within(websocket, encode(message, fmt), server.settings.client_timeout_s)
+            server.metrics.inc("movin_client_frames_sent_total", lab)
+            server.metrics.observe("movin_stage_latency_seconds", sent_lab, time.perf_counter() - result.received)
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass
+    except ClientStalled:
+        await close_stalled(websocket, server.metrics, sensor, "pose")
+    finally:
+        sub.close()
+        server.hub.unsubscribe(handle)
         reader.cancel()
         server.client_closed(sensor, "pose")
 
