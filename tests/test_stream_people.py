@@ -46,11 +46,12 @@ SAMPLE_JSON = FIXTURES / "people_stream_v2.json"
 
 
 def _calibration():
+    from test_people import ROOM, T
+
     from calibration import synthetic as sy
     from calibration.background import BeamBackground
     from calibration.ground import estimate_ground
     from calibration.store import Calibration
-    from test_people import ROOM, T
 
     rng = np.random.default_rng(0)
     empty = [sy.render(SPEC, T, ROOM, rng=rng)[0] for _ in range(8)]
