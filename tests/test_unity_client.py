@@ -91,6 +91,8 @@ def test_core_runner_passes(build):
         "TimestampsPrintAsTheSameDouble",
     ):
         assert f"PASS ProtocolTests.{name}" in proc.stdout or f"PASS MathTests.{name}" in proc.stdout
+    for name in ("TwoPersonBinaryStreamDrivesTwoAvatars", "TwoPersonJsonStreamDrivesTwoAvatars"):
+        assert f"PASS PeopleTests.{name}" in proc.stdout  # two avatars from the recorded two-person stream
 
 
 @needs_mono

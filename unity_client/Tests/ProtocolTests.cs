@@ -215,8 +215,8 @@ namespace Movin.Client.Tests
             for (int i = 0; i < 16; i++) garbage[i] = (byte)'X';
             Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeBinary(garbage), "bad magic 58585858 at byte 0", "magic");
             Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeBinary(pose, 0, 7), "truncated header: 7 bytes", "truncated");
-            var v2 = (byte[])pose.Clone(); v2[4] = 2;
-            Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeBinary(v2), "unsupported version 2", "version");
+            var v2 = (byte[])pose.Clone(); v2[4] = 3;
+            Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeBinary(v2), "unsupported version 3", "version");
             var flags = (byte[])pose.Clone(); flags[7] = 1;
             Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeBinary(flags), "nonzero flags 0x01", "flags");
             Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeBinary(pose, 0, 713), "payload length says 702 bytes but 701 remain", "short");
@@ -257,8 +257,8 @@ namespace Movin.Client.Tests
             var text = File.ReadAllText(Path.Combine(TestRunner.FixturesDir, "skeleton_sample.json"));
             Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeJson(text.Replace("\"+y\"", "\"+z\"")),
                 "unsupported conventions: up +z", "z up");
-            Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeJson(text.Replace("\"protocol\":1", "\"protocol\":2")),
-                "unsupported protocol 2", "protocol 2");
+            Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeJson(text.Replace("\"protocol\":1", "\"protocol\":3")),
+                "unsupported protocol 3", "protocol 3");
             Check.Throws<MovinProtocolException>(() => MovinDecoder.DecodeJson(text.Replace("\"parents\":[-1,0,", "\"parents\":[-1,1,")),
                 "parents[1] = 1", "parent order");
         }

@@ -54,6 +54,9 @@ namespace Movin.Client.Core
         public bool Reconnect = true;
         public double BackoffInitialSeconds = 0.5, BackoffMaxSeconds = 10.0;
         public double ConnectTimeoutSeconds = 5.0;
+        /// On a version-2 stream (?v=2), the one person whose poses this client keeps; 0 keeps
+        /// every pose (a version-1 stream has one person). MovinPeople drives one avatar per person.
+        public uint Person;
 
         public MovinClient(string url, int bufferCapacity = 64, int queueCapacity = 256)
         {
@@ -295,6 +298,7 @@ namespace Movin.Client.Core
                         _state = MovinConnectionState.Streaming;
                         return true;
                     case MovinMessageKind.Pose:
+                        if (Person != 0 && m.Pose.Person != Person) return false;
                         return StorePose(m.Pose, now);
                     case MovinMessageKind.Error:
                         _lastError = "server: " + m.Text;

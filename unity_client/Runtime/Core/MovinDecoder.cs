@@ -8,6 +8,8 @@ namespace Movin.Client.Core
     public static class MovinDecoder
     {
         public const int ProtocolVersion = 1;
+        /// Version 2 (?v=2): every person's poses, enter and leave events.
+        public const int PeopleVersion = 2;
         public const int HeaderSize = 12;
         public const int PoseFixedSize = 16;
         public const int MaxJoints = 1024;
@@ -15,6 +17,11 @@ namespace Movin.Client.Core
         public const byte TypePose = 2;
         public const byte TypePoseStamped = 3;
         public const int StampSize = 45;
+        public const byte TypeEnter = 4;
+        public const byte TypeLeave = 5;
+        public const int PersonPrefixSize = 5;
+        public const int EventSize = 16;
+        static readonly string[] PersonStates = { "tracking", "coasting" };
 
         static readonly UTF8Encoding StrictUtf8 = new UTF8Encoding(false, true);
 
@@ -58,10 +65,10 @@ namespace Movin.Client.Core
             byte type = data[at + 6];
             byte flags = data[at + 7];
             uint length = U32(data, at + 8);
-            if (version != ProtocolVersion)
-                throw new MovinProtocolException("unsupported version " + version + " (this decoder speaks " + ProtocolVersion + ")");
+            if (version != ProtocolVersion && version != PeopleVersion)
+                throw new MovinProtocolException("unsupported version " + version + " (this decoder speaks " + ProtocolVersion + ", " + PeopleVersion + ")");
             if (flags != 0)
-                throw new MovinProtocolException("nonzero flags 0x" + flags.ToString("x2") + " (version 1 defines none)");
+                throw new MovinProtocolException("nonzero flags 0x" + flags.ToString("x2") + " (version " + version + " defines none)");
             int start = at + HeaderSize;
             if ((long)length > end - start)
                 throw new MovinProtocolException("payload length says " + length + " bytes but " + (end - start) + " remain");
@@ -73,6 +80,26 @@ namespace Movin.Client.Core
                 catch (ArgumentException e) { throw new MovinProtocolException("skeleton payload is not UTF-8: " + e.Message); }
                 return DecodeJson(text);
             }
+            if (type == TypePose && version == PeopleVersion)
+            {
+                if (length < PersonPrefixSize)
+                    throw new MovinProtocolException("version 2 pose payload of " + length + " bytes is shorter than its " + PersonPrefixSize + "-byte person prefix");
+                byte state = data[start + 4];
+                if (state >= PersonStates.Length)
+                    throw new MovinProtocolException("unknown person state " + state);
+                var personPose = DecodePosePayload(data, start + PersonPrefixSize, (int)length - PersonPrefixSize);
+                personPose.Person = U32(data, start);
+                personPose.PersonState = PersonStates[state];
+                return new MovinMessage { Kind = MovinMessageKind.Pose, Pose = personPose };
+            }
+            if (type == TypeEnter || type == TypeLeave)
+            {
+                if (version != PeopleVersion)
+                    throw new MovinProtocolException("message type " + type + " needs version 2, got " + version);
+                return DecodeEvent(data, start, (int)length, type);
+            }
+            if (type == TypePoseStamped && version == PeopleVersion)
+                throw new MovinProtocolException("version 2 has no stamped poses (type 3)");
             if (type == TypePose)
                 return new MovinMessage { Kind = MovinMessageKind.Pose, Pose = DecodePosePayload(data, start, (int)length) };
             if (type == TypePoseStamped)
@@ -94,6 +121,31 @@ namespace Movin.Client.Core
                 return new MovinMessage { Kind = MovinMessageKind.Pose, Pose = stamped };
             }
             return new MovinMessage { Kind = MovinMessageKind.Unknown, Text = "binary type " + type };
+        }
+
+        static MovinMessage DecodeEvent(byte[] data, int start, int length, byte type)
+        {
+            string kind = type == TypeEnter ? "enter" : "leave";
+            if (length < EventSize)
+                throw new MovinProtocolException(kind + " payload of " + length + " bytes is shorter than " + EventSize);
+            var e = new MovinPersonEvent { Seq = U32(data, start), Timestamp = F64(data, start + 4), Person = U32(data, start + 12) };
+            int at = start + EventSize, end = start + length;
+            if (type == TypeEnter)
+            {
+                if (at + 2 > end) throw new MovinProtocolException("enter payload of " + length + " bytes has no joint count");
+                int joints = U16(data, at);
+                if (joints < 1 || joints > MaxJoints)
+                    throw new MovinProtocolException("enter joint count " + joints + " outside 1.." + MaxJoints);
+                at += 2;
+                if (end - at != 12 * joints)
+                    throw new MovinProtocolException("enter with " + joints + " joints needs " + (at - start + 12 * joints) + " payload bytes, got " + length);
+                e.Offsets = new Vec3[joints];
+                for (int j = 0; j < joints; j++, at += 12)
+                    e.Offsets[j] = new Vec3(F32(data, at), F32(data, at + 4), F32(data, at + 8));
+            }
+            if (at != end)
+                throw new MovinProtocolException((end - at) + " unexpected bytes at the end of a " + kind + " payload");
+            return new MovinMessage { Kind = type == TypeEnter ? MovinMessageKind.Enter : MovinMessageKind.Leave, Event = e };
         }
 
         static MovinPose DecodePosePayload(byte[] data, int start, int length)
@@ -163,6 +215,13 @@ namespace Movin.Client.Core
             {
                 case "skeleton": return new MovinMessage { Kind = MovinMessageKind.Skeleton, Skeleton = ReadSkeleton(root) };
                 case "pose": return new MovinMessage { Kind = MovinMessageKind.Pose, Pose = ReadPose(root) };
+                case "enter":
+                case "leave":
+                    return new MovinMessage
+                    {
+                        Kind = type.String == "enter" ? MovinMessageKind.Enter : MovinMessageKind.Leave,
+                        Event = ReadEvent(root, type.String == "enter"),
+                    };
                 case "error":
                     var msg = root.Get("message");
                     return new MovinMessage { Kind = MovinMessageKind.Error, Text = msg != null && msg.Kind == JsonKind.String ? msg.String : "(no message)" };
@@ -175,8 +234,8 @@ namespace Movin.Client.Core
         {
             var s = new MovinSkeleton();
             s.Protocol = (int)Num(o, "protocol");
-            if (s.Protocol != ProtocolVersion)
-                throw new MovinProtocolException("unsupported protocol " + s.Protocol + " (this decoder speaks " + ProtocolVersion + ")");
+            if (s.Protocol != ProtocolVersion && s.Protocol != PeopleVersion)
+                throw new MovinProtocolException("unsupported protocol " + s.Protocol + " (this decoder speaks " + ProtocolVersion + ", " + PeopleVersion + ")");
             var names = Arr(o, "joint_names", -1);
             int joints = names.Count;
             if (joints < 1 || joints > MaxJoints)
@@ -242,7 +301,38 @@ namespace Movin.Client.Core
                 pose.LatencyMs[i] = (float)m.Value.Number;
             }
             if (o.Get("rate") != null) pose.Stamp = ReadStamp(o);
+            if (o.Get("person") != null)
+            {
+                pose.Person = PersonId(o);
+                pose.PersonState = Str(o, "state", null);
+                if (Array.IndexOf(PersonStates, pose.PersonState) < 0)
+                    throw new MovinProtocolException("unknown person state " + (pose.PersonState ?? "(none)"));
+            }
             return pose;
+        }
+
+        static uint PersonId(JsonValue o)
+        {
+            double person = Num(o, "person");
+            if (person < 1 || person > uint.MaxValue || person != Math.Floor(person))
+                throw new MovinProtocolException("person must be an integer in 1..2^32-1, got " + person);
+            return (uint)person;
+        }
+
+        static MovinPersonEvent ReadEvent(JsonValue o, bool enter)
+        {
+            double seq = Num(o, "seq");
+            if (seq < 0 || seq > uint.MaxValue || seq != Math.Floor(seq))
+                throw new MovinProtocolException("seq must be an integer in 0..2^32-1, got " + seq);
+            var e = new MovinPersonEvent { Seq = (uint)seq, Timestamp = Num(o, "timestamp"), Person = PersonId(o) };
+            if (enter)
+            {
+                var offsets = Arr(o, "offsets", -1);
+                if (offsets.Count < 1 || offsets.Count > MaxJoints)
+                    throw new MovinProtocolException("enter joint count " + offsets.Count + " outside 1.." + MaxJoints);
+                e.Offsets = Vec3s(offsets, "offsets");
+            }
+            return e;
         }
 
         static MovinStamp ReadStamp(JsonValue o)

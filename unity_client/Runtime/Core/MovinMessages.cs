@@ -9,7 +9,7 @@ namespace Movin.Client.Core
         public MovinProtocolException(string message) : base(message) { }
     }
 
-    public enum MovinMessageKind { Skeleton, Pose, Error, Unknown }
+    public enum MovinMessageKind { Skeleton, Pose, Error, Unknown, Enter, Leave }
 
     /// The stream's first message: joints, parents, rest offsets and the T-pose reference.
     public sealed class MovinSkeleton
@@ -46,6 +46,10 @@ namespace Movin.Client.Core
         public double ReceivedAt = double.NaN;
         /// What a stamped stream (?rate=20|60) adds; HasStamp false on the plain stream.
         public MovinStamp Stamp;
+        /// Version 2: whose pose this is (ids from 1); 0 on a version-1 stream (its one person).
+        public uint Person;
+        /// Version 2: "tracking" (found in this frame) or "coasting"; null on a version-1 stream.
+        public string PersonState;
 
         public int JointCount { get { return Rotations.Length; } }
 
@@ -99,6 +103,8 @@ namespace Movin.Client.Core
             dst.LatencyMs = LatencyMs;
             dst.ReceivedAt = ReceivedAt;
             dst.Stamp = Stamp;
+            dst.Person = Person;
+            dst.PersonState = PersonState;
         }
 
         /// dst = the pose between a (t = 0) and b (t = 1): positions, offsets and contacts lerp,
@@ -127,6 +133,8 @@ namespace Movin.Client.Core
             dst.LatencyMs = b.LatencyMs;
             dst.ReceivedAt = double.NaN;
             dst.Stamp = t > 0f ? b.Stamp : a.Stamp; // the newest frame the pose shows
+            dst.Person = b.Person;
+            dst.PersonState = b.PersonState;
         }
     }
 
@@ -143,12 +151,23 @@ namespace Movin.Client.Core
         public double ServerReceived, ServerPose, ServerOut;
     }
 
-    /// One decoded stream message: exactly one of Skeleton / Pose is set, by Kind.
+    /// Version 2: a person entered (Offsets: their bone offsets, J, metres) or left (Offsets null).
+    public sealed class MovinPersonEvent
+    {
+        public uint Seq;
+        public double Timestamp;
+        public uint Person;
+        public Vec3[] Offsets;
+    }
+
+    /// One decoded stream message: exactly one of Skeleton / Pose / Event is set, by Kind.
     public sealed class MovinMessage
     {
         public MovinMessageKind Kind;
         public MovinSkeleton Skeleton;
         public MovinPose Pose;
+        /// Enter and Leave (version 2).
+        public MovinPersonEvent Event;
         /// The text of an error message, or the type name of an unknown one.
         public string Text;
     }
