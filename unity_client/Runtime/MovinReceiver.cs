@@ -27,6 +27,10 @@ namespace Movin.Client
         [SerializeField, Tooltip("Tell the server, twice a second, how long a pose took from the server to the screen")]
         bool _reportApplied = true;
 
+        [SerializeField, Tooltip("A version-2 stream (&v=2): the person id whose poses this receiver keeps (0: every pose; a version-1 stream has one person)")]
+        [Min(0)]
+        int _person;
+
         [SerializeField, Tooltip("Reconnect after a failure, with exponential backoff")]
         bool _reconnect = true;
 
@@ -43,6 +47,8 @@ namespace Movin.Client
         double _poseToApplyMs = double.NaN, _lastReport;
 
         public string Url { get { return _url; } }
+        /// The person this receiver is bound to on a version-2 stream; set it before Connect.
+        public uint Person { get { return (uint)_person; } set { _person = (int)value; } }
         public float PlayoutDelay { get { return _playoutDelay; } set { _playoutDelay = Mathf.Clamp(value, 0f, 0.5f); } }
         public MovinPlayoutMode PlayoutMode { get { return _playoutMode; } set { _playoutMode = value; } }
         /// The delay in force, seconds: PlayoutDelay, or the display delay on a display-rate stream.
@@ -86,7 +92,7 @@ namespace Movin.Client
             Disconnect();
             try
             {
-                _client = new MovinClient(_url) { Reconnect = _reconnect, BackoffMaxSeconds = _maxBackoff };
+                _client = new MovinClient(_url) { Reconnect = _reconnect, BackoffMaxSeconds = _maxBackoff, Person = (uint)_person };
                 _configError = "";
                 _client.Start();
             }
