@@ -669,6 +669,15 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
     # supervised frames before this run (the rollout length may change between a campaign's runs)
     frames0 = next((h["frames_seen"] for h in reversed(history) if "frames_seen" in h),
                    start * tcfg.batch * tcfg.rollout)
+
+    def frames_at(s: int) -> int:
+        return frames0 + (s - start) * tcfg.batch * tcfg.rollout
+
+    def record(entry: dict) -> None:
+        history.append(entry)
+        with log_path.open("a") as fh:
+            fh.write(json.dumps(entry) + "\n")
+
     validated_at = max((h["step"] for h in history if "live_score" in h), default=-1)
     while step < tcfg.steps and not (tcfg.stop_at and step >= tcfg.stop_at):
         ramp = min(1.0, step / max(1, tcfg.sampling_ramp * tcfg.steps))
@@ -694,7 +703,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             rate = (step - start) / max(elapsed, 1e-9)
             entry["samples_per_s"] = rate * tcfg.batch * tcfg.rollout
             entry["wall_seconds"] = wall0 + elapsed
-            entry["frames_seen"] = frames0 + (step - start) * tcfg.batch * tcfg.rollout
+            entry["frames_seen"] = frames_at(step)
             if val_batches is not None and (step % tcfg.ckpt_every == 0 or step == tcfg.steps):
                 model.eval()
                 with torch.no_grad():
@@ -707,9 +716,7 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             if validator is not None and (step % val_every == 0 or step == tcfg.steps):
                 live_validation(entry)
                 validated_at = step
-            history.append(entry)
-            with log_path.open("a") as fh:
-                fh.write(json.dumps(entry) + "\n")
+            record(entry)
             eta = (tcfg.steps - step) / max(rate, 1e-9)
             val_txt = f" val {entry['val_loss']:.3f} (fk {entry['val_fk'] * 100:.1f} cm)" if "val_loss" in entry else ""
             if "live_score" in entry:
@@ -736,12 +743,9 @@ def train(tcfg: TrainConfig, validator=None) -> Path:
             break
     if validator is not None and validated_at != step:  # each run's last weights are on the curve
         print(f"train: live validation at step {step} before stopping (again to abort)", flush=True)
-        entry = {"step": step, "wall_seconds": wall0 + time.time() - t_start,
-                 "frames_seen": frames0 + (step - start) * tcfg.batch * tcfg.rollout}
+        entry = {"step": step, "wall_seconds": wall0 + time.time() - t_start, "frames_seen": frames_at(step)}
         live_validation(entry)
-        history.append(entry)
-        with log_path.open("a") as fh:
-            fh.write(json.dumps(entry) + "\n")
+        record(entry)
         print(f"step {step}/{tcfg.steps} live MJPE {entry['live_score']:.2f} cm", flush=True)
     checkpoint()
     print(f"train: wrote {ckpt_path} after {(wall0 + time.time() - t_start) / 60:.1f} min")

@@ -252,3 +252,24 @@ def test_a_cache_of_several_folders_trains_on_all_of_them(tmp_path):
     assert np.all(starts - 1 >= both.seq_start[starts])
     with pytest.raises(SystemExit, match="names no folder"):
         cache_folders(" , ")
+
+
+def test_a_run_validates_its_last_weights_before_it_stops(tmp_path):
+    """A run stopped between validations validates its last weights first, so every run's end is
+    on the curve; resumed at that step, it stops at once without validating again."""
+    from model.train import TrainConfig, train
+
+    calls = []
+
+    def validator(model, norm):
+        calls.append(1)
+        return {"score": 1.5}
+
+    synthetic_cache(tmp_path / "cache")
+    common = dict(cache=str(tmp_path / "cache"), steps=6, out=str(tmp_path / "a"), state=str(tmp_path / "a.pt"),
+                  val_every=100, stop_at=2, **RECIPE)
+    train(TrainConfig(**common), validator=validator)
+    live = [e for e in _losses(tmp_path / "a") if "live_score" in e]
+    assert [(e["step"], e["live_score"], e["frames_seen"]) for e in live] == [(2, 1.5, 2 * 8 * 4)]
+    train(TrainConfig(**common), validator=validator)
+    assert len(calls) == 1 and torch.load(tmp_path / "a.pt", weights_only=False)["step"] == 2
