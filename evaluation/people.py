@@ -30,12 +30,6 @@ MATCH_M = 0.5  # m, pelvis to pelvis: farther is not the same person
 VISIBLE_SHARE = 0.5  # of the returns the performer has alone in the same frame
 
 
-def _calibrate(frames: list[np.ndarray], profile):
-    from calibration.policy import calibrate
-
-    return calibrate(frames, profile=profile)
-
-
 def _clip_world(pose, R: np.ndarray, t: np.ndarray, skeleton) -> dict:
     """A pose in the calibrated world -> positions, rotations, root, contacts in the clip's world."""
     from model.kinematics import forward_kinematics
@@ -53,12 +47,11 @@ def _clip_world(pose, R: np.ndarray, t: np.ndarray, skeleton) -> dict:
 def track_session(session, tracker_factory, max_people: int):
     """Calibrate from the empty frames, run a fresh tracker on the rest -> (results, R, t) with
     (R, t) the calibrated world -> the clip's."""
-    from formats.profiles import SensorProfile
+    from calibration.policy import calibrate_session
 
     frames = session.frames()
     E = session.empty_frames
-    profile = SensorProfile.from_json(str(session["sensor_profile"]))
-    calibration = _calibrate(frames[:E], profile)
+    calibration = calibrate_session(frames[:E], session)
     tracker = tracker_factory(calibration, max_people)
     results = list(tracker.run(frames[E:], session.timestamps[E:]))
     T = session.T_world_sensor @ np.linalg.inv(calibration.T_world_sensor)
