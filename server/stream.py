@@ -205,17 +205,42 @@ async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: s
         return
     loop = asyncio.get_running_loop()
     lab = labels(sensor=sensor)
-    sent_lab = labels(sensor=sensor, stage="sent")  # ingest receipt to the pose handed to this socket
     # the 60 Hz stream queues a few more steps: the same seconds of slack as the 20 Hz one
     size = server.settings.client_queue * (3 if rate == 60 else 1)
     sub = AsyncQueueSubscriber(loop, maxsize=size, accept=lambda r: r.pose is not None,
                                on_drop=lambda: server.metrics.inc("movin_client_frames_dropped_total", lab))
     await _send(websocket, encode(_skeleton(server, rate), fmt))
     if rate == 60:
-        key = server.display.subscribe(sensor, sub)
-        handle = None
+        subscribe, unsubscribe = (lambda q: server.display.subscribe(sensor, q)), server.display.unsubscribe
     else:
-        handle = server.hub.subscribe(sensor, sub)
+        subscribe, unsubscribe = (lambda q: server.hub.subscribe(sensor, q)), server.hub.unsubscribe
+    await _serve(websocket, server, sensor, sub, subscribe, unsubscribe,
+                 lambda result: (server.encode_cache.get(result, fmt, rate),))
+
+
+async def _run_people_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str) -> None:
+    """Version 2: the skeleton (``"protocol": 2``), then each frame's ``people_messages``."""
+    loop = asyncio.get_running_loop()
+    lab = labels(sensor=sensor)
+    sub = AsyncQueueSubscriber(loop, maxsize=server.settings.client_queue,
+                               accept=lambda r: bool(r.people) or bool(r.events),
+                               on_drop=lambda: server.metrics.inc("movin_client_frames_dropped_total", lab))
+    skeleton = {**server.hub.skeleton_message(), "protocol": PEOPLE_VERSION}
+    await _send(websocket, encode(skeleton, fmt))
+    rest = skeleton["offsets"]
+    known: set[int] = set()
+    await _serve(websocket, server, sensor, sub, lambda q: server.hub.subscribe(sensor, q), server.hub.unsubscribe,
+                 lambda result: [encode(m, fmt) for m in people_messages(result, known, rest)])
+
+
+async def _serve(websocket: WebSocket, server: Any, sensor: str, sub: AsyncQueueSubscriber, subscribe, unsubscribe,
+                 payloads) -> None:
+    """Every pose stream's loop: ``subscribe(sub)`` to its source, send ``payloads(result)`` of each
+    result within the client timeout (the one slow-client rule), count and time it, and let go of
+    everything when the client leaves."""
+    lab = labels(sensor=sensor)
+    sent_lab = labels(sensor=sensor, stage="sent")  # ingest receipt to the pose handed to this socket
+    handle = subscribe(sub)
     server.client_opened(sensor, "pose")
     reader = asyncio.ensure_future(_drain_incoming(websocket, sub, server, sensor))
     try:
@@ -223,7 +248,8 @@ async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: s
             result = await sub.get()
             if result is None:  # the client went away (the reader closed the queue)
                 break
-            await send_within(websocket, server.encode_cache.get(result, fmt, rate), server.settings.client_timeout_s)
+            for payload in payloads(result):
+                await send_within(websocket, payload, server.settings.client_timeout_s)
             server.metrics.inc("movin_client_frames_sent_total", lab)
             received = result.source.received if isinstance(result, DisplayPose) else result.received
             server.metrics.observe("movin_stage_latency_seconds", sent_lab, time.perf_counter() - received)
@@ -233,45 +259,7 @@ async def run_pose_stream(websocket: WebSocket, server: Any, sensor: str, fmt: s
         await close_stalled(websocket, server.metrics, sensor, "pose")
     finally:
         sub.close()
-        if handle is None:
-            server.display.unsubscribe(key)
-        else:
-            server.hub.unsubscribe(handle)
-        reader.cancel()
-        server.client_closed(sensor, "pose")
-
-
-async def _run_people_stream(websocket: WebSocket, server: Any, sensor: str, fmt: str) -> None:
-    """Version 2: the skeleton (``"protocol": 2``), then each frame's ``people_messages``."""
-    loop = asyncio.get_running_loop()
-    lab = labels(sensor=sensor)
-    sent_lab = labels(sensor=sensor, stage="sent")
-    sub = AsyncQueueSubscriber(loop, maxsize=server.settings.client_queue,
-                               accept=lambda r: bool(r.people) or bool(r.events),
-                               on_drop=lambda: server.metrics.inc("movin_client_frames_dropped_total", lab))
-    skeleton = {**server.hub.skeleton_message(), "protocol": PEOPLE_VERSION}
-    await _send(websocket, encode(skeleton, fmt))
-    rest = skeleton["offsets"]
-    known: set[int] = set()
-    handle = server.hub.subscribe(sensor, sub)
-    server.client_opened(sensor, "pose")
-    reader = asyncio.ensure_future(_drain_incoming(websocket, sub, server, sensor))
-    try:
-        while True:
-            result = await sub.get()
-            if result is None:
-                break
-            for message in people_messages(result, known, rest):
-                await send_within(websocket, encode(message, fmt), server.settings.client_timeout_s)
-            server.metrics.inc("movin_client_frames_sent_total", lab)
-            server.metrics.observe("movin_stage_latency_seconds", sent_lab, time.perf_counter() - result.received)
-    except (WebSocketDisconnect, RuntimeError, OSError):
-        pass
-    except ClientStalled:
-        await close_stalled(websocket, server.metrics, sensor, "pose")
-    finally:
-        sub.close()
-        server.hub.unsubscribe(handle)
+        unsubscribe(handle)
         reader.cancel()
         server.client_closed(sensor, "pose")
 
